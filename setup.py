@@ -76,7 +76,7 @@ if __name__ == '__main__':
         package_dir={'': PACKAGE_ROOT},
         packages=find_packages(PACKAGE_ROOT),
         include_package_data=True,
-        package_data={'lags': ['.mim/**/*', '.mim/*']},
+        package_data={'lags': ['.mim/**/*', '.mim/*', 'ops/csrc/*.cpp']},
         install_requires=read_requirements('runtime'),
         extras_require={'tests': read_requirements('tests')},
         zip_safe=False,

@@ -4,13 +4,17 @@ Scene: the paper's two streams, 8192 fine Gaussians (scales 0.1-1.5 m) and 512 c
 (1-3 m), random rotations and opacities, C feature channels, on the Occ3D grid (200 x 200 x 16,
 0.4 m voxels, grid_min (-40, -40, -1)).
 
-* ours: each Gaussian bounded by its tight axis-aligned box (half-extent 3 sqrt(Sigma_aa)).
+* ours: each Gaussian bounded by its tight axis-aligned box (half-extent 3 sqrt(Sigma_aa)), whose
+  (x, y) columns are walked with the z-interval inside the cutoff ellipsoid solved in closed form.
 * baseline: each Gaussian bounded by a cube of radius ceil(3 * largest scale / voxel) voxels around
   its centre voxel, the bound GaussianFormer-2's splatting op uses, with the Mahalanobis test
-  evaluated at every voxel of the cube (``every_voxel_pairs`` below). The pairs that pass go through
-  the same sparse feature engine (``splat_with_footprints``) as ours, so the ratio measures the
-  footprint handling (bound + how its voxels are visited), not a slower feature path; the script
-  checks that both give the same volumes and gradients.
+  evaluated at every voxel of the cube (``box_scan=True``), on the chunked PyTorch engine.
+
+Each bound runs on both engines of ``splat_with_footprints`` (on CPU): the chunked PyTorch path
+(pairs as tensors, C-wide work as CSR sparse products) and the fused CPU kernel (the default on
+CPU). The table gives every variant against the baseline, so the gain of the bound (same engine,
+other bound) and of the engine (same bound, other engine) can be read apart; a float64 check on a
+small scene confirms that all variants compute the same volumes and gradients.
 
 Every measurement runs in a fresh subprocess (peak RSS on CPU, ``max_memory_allocated`` on CUDA).
 Also printed: cost against the number of Gaussians (should grow linearly) and the peak memory of
@@ -34,6 +38,7 @@ import time
 import torch
 
 from lags.ops import gaussian_splat, sliding_window_attention
+from lags.ops.cpu_kernels import load_splat_kernel
 from lags.ops.gaussian_splat import quaternion_to_rotation, splat_with_footprints, tight_footprint
 
 GRID_MIN = (-40.0, -40.0, -1.0)
@@ -62,31 +67,6 @@ def make_scene(num_fine, num_coarse, channels, device, seed=0):
     return [t.to(device).requires_grad_() for t in (means, scales, rotations, opacities, features)]
 
 
-def every_voxel_pairs(plan, start, stop, means, precision):
-    """Baseline pair enumeration: evaluates q at every voxel of each footprint box, then keeps q <= c^2.
-
-    This is what a cube-bounded op does (one Mahalanobis test per voxel of the cube); same return
-    contract as ``lags.ops.gaussian_splat.enumerate_pairs``.
-    """
-    counts = plan.counts[start:stop]
-    total = int(counts.sum())
-    device = counts.device
-    local = torch.repeat_interleave(torch.arange(stop - start, device=device), counts, output_size=total)
-    rank = torch.arange(total, device=device) - (torch.cumsum(counts, 0) - counts)[local]
-    size = plan.size[start:stop][local]
-    ix = torch.div(rank, size[:, 1] * size[:, 2], rounding_mode='floor')
-    rest = rank - ix * size[:, 1] * size[:, 2]
-    iy = torch.div(rest, size[:, 2], rounding_mode='floor')
-    index = torch.stack((ix, iy, rest - iy * size[:, 2]), 1) + plan.lo[start:stop][local]
-    gidx = plan.order[start:stop]
-    offset = plan.grid_min + (index.to(means.dtype) + 0.5) * plan.voxel_size - means[gidx][local]
-    q = (offset * torch.einsum('pab,pb->pa', precision[gidx][local], offset)).sum(1)
-    keep = torch.nonzero(q <= plan.cutoff**2).squeeze(1)
-    nx, ny, nz = plan.grid_shape
-    flat = ((plan.batch[start:stop][local] * nx + index[:, 0]) * ny + index[:, 1]) * nz + index[:, 2]
-    return local[keep], flat[keep], offset[keep], q[keep]
-
-
 def cube_boxes(means, scales, grid_min, voxel_size, grid_shape, cutoff):
     """Cube of radius ceil(cutoff * largest scale / voxel) voxels around the centre voxel."""
     radius = torch.ceil(cutoff * scales.max(-1, keepdim=True).values / voxel_size)
@@ -98,7 +78,7 @@ def cube_boxes(means, scales, grid_min, voxel_size, grid_shape, cutoff):
 
 
 def cube_bounded_splat(
-    means, scales, rotations, opacities, features, grid_min, voxel_size, grid_shape, cutoff
+    means, scales, rotations, opacities, features, grid_min, voxel_size, grid_shape, cutoff, backend=None
 ):
     """The baseline: eqs. (1)-(2) over cube footprints, every voxel of the cube tested."""
     rot = quaternion_to_rotation(rotations)
@@ -109,8 +89,9 @@ def cube_bounded_splat(
     with torch.no_grad():
         lo, size = cube_boxes(means, scales, gmin, vsize, grid_shape, cutoff)
     return splat_with_footprints(
-        means, precision, weight_scale, features, lo, size, gmin, vsize, grid_shape, cutoff, every_voxel_pairs
-    )
+        means, precision, weight_scale, features, lo, size, gmin, vsize, grid_shape, cutoff,
+        box_scan=True, backend=backend,
+    )  # fmt: skip
 
 
 def box_voxels(inputs, kind):
@@ -125,6 +106,31 @@ def box_voxels(inputs, kind):
         cov_diag = (rot.square() * scales.square().unsqueeze(-2)).sum(-1)
         _, size = tight_footprint(means, cov_diag, gmin, vsize, GRID_SHAPE, CUTOFF)
     return int(size.prod(-1).sum())
+
+
+def agreement(device, fine=96, coarse=8, channels=5):
+    """Max relative difference, in float64, between the variants on a small scene (all should agree).
+
+    float64 because in float32 the result near the cutoff surface depends on rounding (a pair with
+    q within ~1e-5 of cutoff**2 may fall on either side), so float32 variants differ by design.
+    """
+    inputs = [t.detach().double() for t in make_scene(fine, coarse, channels, device, seed=1)]
+    engines = ('torch', 'cpp') if device == 'cpu' else ('torch',)
+    outputs = []
+    for fn in (gaussian_splat, cube_bounded_splat):
+        for engine in engines:
+            leaves = [t.clone().requires_grad_() for t in inputs]
+            occ, feat = fn(*leaves, GRID_MIN, (VOXEL,) * 3, GRID_SHAPE, CUTOFF, backend=engine)
+            weights = torch.linspace(-1.0, 1.0, channels, dtype=feat.dtype, device=device).view(
+                1, -1, 1, 1, 1
+            )
+            (occ.sum() + (feat * weights).sum()).backward()
+            outputs.append([occ.detach(), feat.detach()] + [t.grad for t in leaves])
+    return max(
+        float((a - b).abs().max() / b.abs().max().clamp(min=1e-30))
+        for other in outputs[1:]
+        for a, b in zip(other, outputs[0])
+    )
 
 
 # ------------------------------------------------------------------ worker side
@@ -146,11 +152,13 @@ def worker(args):
     torch.manual_seed(0)
     out = {}
     if args.worker in ('ours', 'cube'):
+        if device == 'cpu' and args.backend != 'torch':
+            load_splat_kernel(required=True)  # build / load the fused kernel before the clock starts
         inputs = make_scene(args.fine, args.coarse, args.channels, device)
         fn = gaussian_splat if args.worker == 'ours' else cube_bounded_splat
 
         def splat():
-            return fn(*inputs, GRID_MIN, (VOXEL,) * 3, GRID_SHAPE, CUTOFF)
+            return fn(*inputs, GRID_MIN, (VOXEL,) * 3, GRID_SHAPE, CUTOFF, backend=args.backend)
 
     else:  # window attention: 'wsa' or 'dense'
         gen = torch.Generator().manual_seed(0)
@@ -170,8 +178,6 @@ def worker(args):
         _sync(device)
         t2 = time.perf_counter()
         out.update(forward_s=t1 - t0, backward_s=t2 - t1, occupied=float((occ > 0).float().mean()))
-        if args.check:
-            torch.save((occ.detach().cpu(), feat.detach()[0, :4].cpu(), inputs[0].grad.cpu()), args.check)
     else:
         if args.worker == 'wsa':
             o = sliding_window_attention(q, k, v, args.window)
@@ -229,7 +235,7 @@ def main(argv=None):
     parser.add_argument('--heads', type=int, default=8, help=argparse.SUPPRESS)
     parser.add_argument('--head-dim', type=int, default=32, help=argparse.SUPPRESS)
     parser.add_argument('--window', type=int, default=1024, help=argparse.SUPPRESS)
-    parser.add_argument('--check', help=argparse.SUPPRESS)
+    parser.add_argument('--backend', default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -241,42 +247,45 @@ def main(argv=None):
     fine, coarse = (2048, 128) if args.quick else (8192, 512)
     print(f'device {args.device}, threads {torch.get_num_threads()}, C = {args.channels}, grid {GRID_SHAPE}')
 
-    # 1. ours vs cube-bounded, same scene.
+    # 1. ours vs cube-bounded, same scene; every variant in its own process.
     scene = make_scene(fine, coarse, 1, 'cpu')
     pairs = {kind: box_voxels(scene, kind) for kind in ('ours', 'cube')}
-    check = {kind: f'/tmp/benchmark_splat_{os.getpid()}_{kind}.pt' for kind in ('ours', 'cube')}
-    res = {
-        kind: run_worker(args, worker=kind, fine=fine, coarse=coarse, check=check[kind])
-        for kind in ('ours', 'cube')
-    }
+    engines = ('torch', 'cpp') if args.device == 'cpu' else ('torch',)
+    variants = [(kind, engine) for kind in ('cube', 'ours') for engine in engines]
+    res = {v: run_worker(args, worker=v[0], backend=v[1], fine=fine, coarse=coarse) for v in variants}
     print(f'\n{fine} fine + {coarse} coarse Gaussians, forward + backward')
     print(
-        f'{"bound":<22}{"box voxels (M)":>16}{"forward s":>11}{"backward s":>12}{"total s":>9}'
-        f'{"peak MiB":>10}'
+        f'{"bound":<20}{"engine":<16}{"box voxels (M)":>15}{"forward s":>11}{"backward s":>12}'
+        f'{"total s":>9}{"vs baseline":>13}{"peak MiB":>10}'
     )
-    for kind, name in (('cube', 'cube (GF-2 bound)'), ('ours', 'tight box (ours)')):
-        r = res[kind]
+    baseline = res[('cube', 'torch')]
+    t_base = baseline.get('forward_s', math.nan) + baseline.get('backward_s', math.nan)
+    for kind, engine in variants:
+        r = res[(kind, engine)]
+        name = 'cube (GF-2 bound)' if kind == 'cube' else 'tight box (ours)'
+        label = 'chunked PyTorch' if engine == 'torch' else 'fused CPU'
         if 'error' in r:
-            print(f'{name:<22} failed: {r["error"]}')
+            print(f'{name:<20}{label:<16} failed: {r["error"]}')
             continue
         total = r['forward_s'] + r['backward_s']
         print(
-            f'{name:<22}{pairs[kind] / 1e6:>16.2f}{r["forward_s"]:>11.2f}{r["backward_s"]:>12.2f}'
-            f'{total:>9.2f}{r["peak_mib"]:>10.0f}'
+            f'{name:<20}{label:<16}{pairs[kind] / 1e6:>15.2f}{r["forward_s"]:>11.2f}{r["backward_s"]:>12.2f}'
+            f'{total:>9.2f}{t_base / total:>12.2f}x{r["peak_mib"]:>10.0f}'
         )
-    if 'error' not in res['ours'] and 'error' not in res['cube']:
-        t_ours = res['ours']['forward_s'] + res['ours']['backward_s']
-        t_cube = res['cube']['forward_s'] + res['cube']['backward_s']
-        a, b = torch.load(check['ours']), torch.load(check['cube'])
-        diff = max(float((x - y).abs().max() / y.abs().max()) for x, y in zip(a, b))
+    default = ('ours', 'cpp' if args.device == 'cpu' else 'torch')
+    if 'error' not in res[default] and math.isfinite(t_base):
+        t_ours = res[default]['forward_s'] + res[default]['backward_s']
+        fewer = pairs['cube'] / pairs['ours']
         print(
-            f'speed-up (cube / ours, forward + backward): {t_cube / t_ours:.2f}x; box voxels '
-            f'{pairs["cube"] / pairs["ours"]:.2f}x fewer; occupied fraction {res["ours"]["occupied"]:.3f}'
+            f'speed-up of gaussian_splat (default engine) over the cube-bounded baseline (chunked PyTorch, '
+            f'every cube voxel tested): {t_base / t_ours:.2f}x; box voxels {fewer:.2f}x fewer; '
+            f'occupied fraction {res[default]["occupied"]:.3f}'
         )
-        print(f'max relative difference of occ, feat[:4], dL/dmeans between the two: {diff:.1e}')
-    for path in check.values():
-        if os.path.exists(path):
-            os.remove(path)
+    if args.device == 'cpu' and all('error' not in res[(k, 'cpp')] for k in ('cube', 'ours')):
+        t_fc = res[('cube', 'cpp')]['forward_s'] + res[('cube', 'cpp')]['backward_s']
+        t_fo = res[('ours', 'cpp')]['forward_s'] + res[('ours', 'cpp')]['backward_s']
+        print(f'same fused engine, cube bound / tight bound: {t_fc / t_fo:.2f}x (the bound alone)')
+    print(f'float64 agreement of the variants (occ, feat, all five gradients): {agreement(args.device):.1e}')
 
     # 2. cost against the number of Gaussians (fine-stream scales), ours only.
     if not args.skip_scaling:

@@ -104,5 +104,8 @@ import lags
 print(f'[make env] torch {torch.__version__}, mmengine {mmengine.__version__}, mmcv {mmcv.__version__} (ops), '
       f'mmdet {mmdet.__version__}, mmdet3d {mmdet3d.__version__}, lags {lags.__version__}')
 PY
+say "building the fused CPU kernels of lags.ops (once per source change, cached in ~/.cache/torch_extensions)"
+"$VENV/bin/python" -c 'from lags.ops.cpu_kernels import load_splat_kernel; load_splat_kernel(required=True)' \
+  || die "building the fused CPU splat kernel failed (needs g++ and ninja; see above); LAGS_SPLAT_BACKEND=torch runs without it"
 echo "$FINGERPRINT" > "$STAMP"
 say "ready: source $VENV/bin/activate"

@@ -1,4 +1,7 @@
-"""gaussian_splat against a dense float64 evaluation of the paper's eqs. (1)-(2)."""
+"""gaussian_splat against a dense float64 evaluation of the paper's eqs. (1)-(2).
+
+Every test runs on both engines: the chunked PyTorch path and the fused CPU kernel.
+"""
 
 from __future__ import annotations
 
@@ -10,12 +13,22 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from lags.ops import gaussian_splat
+from lags.ops.cpu_kernels import BACKEND_ENV, load_splat_kernel
 from lags.ops.gaussian_splat import tight_footprint
 
 F64 = torch.float64
 GRID_MIN = (-1.0, -0.5, 0.2)
 VOXEL = (0.3, 0.25, 0.35)
 SHAPE = (7, 6, 5)
+
+
+@pytest.fixture(autouse=True, params=['torch', 'cpp'])
+def splat_backend(request, monkeypatch):
+    """Runs the test with LAGS_SPLAT_BACKEND set to each engine ('cpp' must build here)."""
+    if request.param == 'cpp':
+        load_splat_kernel(required=True)
+    monkeypatch.setenv(BACKEND_ENV, request.param)
+    return request.param
 
 
 def _hamilton(p, q):

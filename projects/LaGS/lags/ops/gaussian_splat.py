@@ -33,10 +33,12 @@ import math
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from types import ModuleType
 
 import torch
 from torch import Tensor
 
+from .cpu_kernels import load_splat_kernel, resolve_backend
 from .serialize import MAX_DEPTH, serialize
 
 #: Widening of every footprint box, in voxels, so that floating-point rounding never drops a voxel
@@ -82,7 +84,13 @@ class SplatPlan:
     grid_min: Tensor  # (3,) compute dtype
     voxel_size: Tensor  # (3,) compute dtype
     cutoff: float
-    pair_enumerator: Callable  # (plan, start, stop, means, precision) -> pairs, see enumerate_pairs
+    box_scan: bool = False  # test every voxel of each box (enumerate_box_pairs), not column intervals
+    kernel: ModuleType | None = None  # the fused CPU kernel (cpu_kernels.py), or None: PyTorch chunks
+
+    @property
+    def pair_enumerator(self) -> Callable:
+        """(plan, start, stop, means, precision) -> the chunk's pairs, see :func:`enumerate_pairs`."""
+        return enumerate_box_pairs if self.box_scan else enumerate_pairs
 
     @property
     def num_voxels(self) -> int:
@@ -98,7 +106,8 @@ def build_plan(
     grid_shape: tuple[int, int, int],
     cutoff: float,
     channels: int,
-    pair_enumerator: Callable | None = None,
+    box_scan: bool = False,
+    kernel: ModuleType | None = None,
 ) -> SplatPlan:
     """Sorts and chunks the Gaussians of non-empty footprints.
 
@@ -108,7 +117,8 @@ def build_plan(
         size: (B, G, 3) int64 voxels per axis of each box (0 where the box misses the grid).
         grid_min, voxel_size: (3,) metres. grid_shape: (X, Y, Z). cutoff: Mahalanobis radius.
         channels: C, sets the chunk size.
-        pair_enumerator: see :func:`splat_with_footprints`.
+        box_scan: see :func:`splat_with_footprints`.
+        kernel: the fused CPU kernel to run the plan with (None: the chunked PyTorch path).
     """
     bsz, num, _ = means.shape
     device = means.device
@@ -145,7 +155,8 @@ def build_plan(
         grid_min=grid_min,
         voxel_size=voxel_size,
         cutoff=cutoff,
-        pair_enumerator=pair_enumerator or enumerate_pairs,
+        box_scan=box_scan,
+        kernel=kernel,
     )
 
 
@@ -215,6 +226,30 @@ def enumerate_pairs(plan: SplatPlan, start: int, stop: int, means: Tensor, preci
     return local, flat, offset, q
 
 
+def enumerate_box_pairs(plan: SplatPlan, start: int, stop: int, means: Tensor, precision: Tensor):
+    """The pairs of one chunk found by testing ``q <= cutoff**2`` at every voxel of each box.
+
+    What a box- or cube-bounded op does (one Mahalanobis test per voxel of the box); kept for
+    ``tools/benchmark_splat.py``, which measures it against :func:`enumerate_pairs`. Same return
+    contract as :func:`enumerate_pairs`.
+    """
+    counts = plan.counts[start:stop]
+    local, rank = _row_split(counts)
+    size = plan.size[start:stop].index_select(0, local)
+    ix = torch.div(rank, size[:, 1] * size[:, 2], rounding_mode='floor')
+    rest = rank - ix * size[:, 1] * size[:, 2]
+    iy = torch.div(rest, size[:, 2], rounding_mode='floor')
+    index = torch.stack((ix, iy, rest - iy * size[:, 2]), 1) + plan.lo[start:stop].index_select(0, local)
+    gidx = plan.order[start:stop].index_select(0, local)
+    offset = plan.grid_min + (index.to(means.dtype) + 0.5) * plan.voxel_size - means.index_select(0, gidx)
+    q = (offset * torch.einsum('pab,pb->pa', precision.index_select(0, gidx), offset)).sum(1)
+    keep = torch.nonzero(q <= plan.cutoff**2).squeeze(1)
+    nx, ny, nz = plan.grid_shape
+    batch = plan.batch[start:stop].index_select(0, local)
+    flat = ((batch * nx + index[:, 0]) * ny + index[:, 1]) * nz + index[:, 2]
+    return local[keep], flat[keep], offset[keep], q[keep]
+
+
 def _occupancy_factors(g: Tensor) -> tuple[Tensor, Tensor]:
     """log(1 - g) where g < 1 (else 0) and the indicator of exact zero factors (g == 1)."""
     is_zero = g >= 1.0
@@ -222,35 +257,57 @@ def _occupancy_factors(g: Tensor) -> tuple[Tensor, Tensor]:
     return log_factor, is_zero.to(g.dtype)
 
 
+def _kernel_plan_args(plan: SplatPlan) -> tuple:
+    """The plan's integer bookkeeping and grid constants, in the fused kernel's argument order."""
+    return (
+        plan.order, plan.lo, plan.size, plan.batch, plan.batch_size, list(plan.grid_shape),
+        plan.grid_min.tolist(), plan.voxel_size.tolist(), float(plan.cutoff), FOOTPRINT_PAD_VOXELS,
+        plan.box_scan,
+    )  # fmt: skip
+
+
+def _forward_sums_torch(means, precision, weight_scale, features, plan: SplatPlan):
+    """Per-voxel sums of the forward, chunk by chunk: log_free, zero_factors, denom (V,), numer (V, C)."""
+    total_voxels = plan.batch_size * plan.num_voxels
+    log_free = means.new_zeros(total_voxels)  # sum of log(1 - g) over the factors g < 1
+    zero_factors = means.new_zeros(total_voxels)  # number of factors with g == 1
+    denom = means.new_zeros(total_voxels)  # sum_i w_i
+    numer = means.new_zeros(total_voxels, features.shape[1])  # sum_i w_i e_i, voxel-major
+    for start, stop in plan.chunks:
+        local, flat, _, q = plan.pair_enumerator(plan, start, stop, means, precision)
+        if local.numel() == 0:
+            continue
+        g = torch.exp(-0.5 * q)
+        log_factor, is_zero = _occupancy_factors(g)
+        log_free.index_add_(0, flat, log_factor)
+        zero_factors.index_add_(0, flat, is_zero)
+        gidx = plan.order[start:stop]
+        w = weight_scale.index_select(0, gidx).index_select(0, local) * g
+        denom.index_add_(0, flat, w)
+        # sum_i w_i e_i as a voxel-major CSR over the voxels this chunk touches.
+        by_voxel = torch.argsort(flat, stable=True)
+        voxels, per_voxel = torch.unique_consecutive(flat[by_voxel], return_counts=True)
+        weights = _sparse_csr(
+            _crow_from_counts(per_voxel), local[by_voxel], w[by_voxel], (voxels.numel(), stop - start)
+        )
+        numer.index_add_(0, voxels, weights @ features[gidx])
+    return log_free, zero_factors, denom, numer
+
+
 class _GaussianSplatFunction(torch.autograd.Function):
     """Sparse splat with an explicit backward; inputs are flattened over (B, G)."""
 
     @staticmethod
     def forward(ctx, means, precision, weight_scale, features, plan: SplatPlan):
-        total_voxels = plan.batch_size * plan.num_voxels
         channels = features.shape[1]
-        log_free = means.new_zeros(total_voxels)  # sum of log(1 - g) over the factors g < 1
-        zero_factors = means.new_zeros(total_voxels)  # number of factors with g == 1
-        denom = means.new_zeros(total_voxels)  # sum_i w_i
-        numer = means.new_zeros(total_voxels, channels)  # sum_i w_i e_i, voxel-major
-        for start, stop in plan.chunks:
-            local, flat, _, q = plan.pair_enumerator(plan, start, stop, means, precision)
-            if local.numel() == 0:
-                continue
-            g = torch.exp(-0.5 * q)
-            log_factor, is_zero = _occupancy_factors(g)
-            log_free.index_add_(0, flat, log_factor)
-            zero_factors.index_add_(0, flat, is_zero)
-            gidx = plan.order[start:stop]
-            w = weight_scale.index_select(0, gidx).index_select(0, local) * g
-            denom.index_add_(0, flat, w)
-            # sum_i w_i e_i as a voxel-major CSR over the voxels this chunk touches.
-            by_voxel = torch.argsort(flat, stable=True)
-            voxels, per_voxel = torch.unique_consecutive(flat[by_voxel], return_counts=True)
-            weights = _sparse_csr(
-                _crow_from_counts(per_voxel), local[by_voxel], w[by_voxel], (voxels.numel(), stop - start)
+        if plan.kernel is not None:
+            log_free, zero_factors, denom, numer = plan.kernel.forward(
+                means, precision, weight_scale, features, *_kernel_plan_args(plan)
             )
-            numer.index_add_(0, voxels, weights @ features[gidx])
+        else:
+            log_free, zero_factors, denom, numer = _forward_sums_torch(
+                means, precision, weight_scale, features, plan
+            )
         occ = torch.where(zero_factors > 0, torch.ones_like(log_free), -torch.expm1(log_free))
         scale = torch.where(denom > 0, occ / torch.where(denom > 0, denom, torch.ones_like(denom)), 0.0)
         feat = numer.mul_(scale.unsqueeze(1))  # occ * numer / denom, in place
@@ -269,7 +326,6 @@ class _GaussianSplatFunction(torch.autograd.Function):
     def backward(ctx, grad_occ, grad_feat):
         plan: SplatPlan = ctx.plan
         means, precision, weight_scale, features, log_free, zero_factors, denom, occ, feat = ctx.saved_tensors
-        need_means, need_prec, need_scale, need_feat = ctx.needs_input_grad[:4]
         bsz, channels = plan.batch_size, features.shape[1]
         total_voxels = bsz * plan.num_voxels
         occ_flat = occ.reshape(-1)
@@ -282,67 +338,117 @@ class _GaussianSplatFunction(torch.autograd.Function):
         # <dL/dfeat, F> with F = numer / denom = feat / occ (occ > 0 wherever denom > 0).
         safe_occ = torch.where(occ_flat > 0, occ_flat, torch.ones_like(occ_flat))
         grad_dot_avg = torch.einsum('vc,vc->v', grad_feat, feat) / safe_occ
-        grad_occ_total = grad_occ + grad_dot_avg  # dL/docc through both outputs
-        # A = occ / denom; dL/dnumer = A * dL/dfeat, dL/ddenom = -A * <dL/dfeat, F>.
-        ratio = torch.where(denom > 0, occ_flat / torch.where(denom > 0, denom, torch.ones_like(denom)), 0.0)
-        grad_numer = grad_feat * ratio.unsqueeze(1)
-        grad_denom = -ratio * grad_dot_avg
-        free_all = torch.exp(log_free)
+        voxel_terms = _VoxelGradients(
+            grad_feat=grad_feat,
+            # A = occ / denom; dL/dnumer = A * dL/dfeat, dL/ddenom = -A * <dL/dfeat, F>.
+            ratio=torch.where(
+                denom > 0, occ_flat / torch.where(denom > 0, denom, torch.ones_like(denom)), 0.0
+            ),
+            grad_dot_avg=grad_dot_avg,
+            grad_occ_total=grad_occ + grad_dot_avg,  # dL/docc through both outputs
+            log_free=log_free,
+            zero_factors=zero_factors,
+            free_all=torch.exp(log_free),
+        )
+        if plan.kernel is not None:
+            grads = _backward_kernel(means, precision, weight_scale, features, plan, voxel_terms)
+        else:
+            grads = _backward_torch(
+                means, precision, weight_scale, features, plan, voxel_terms, ctx.needs_input_grad[:4]
+            )
+        return (*(g if need else None for g, need in zip(grads, ctx.needs_input_grad[:4])), None)
 
-        grad_means = torch.zeros_like(means) if need_means else None
-        grad_prec = torch.zeros_like(precision) if need_prec else None
-        grad_scale = torch.zeros_like(weight_scale) if need_scale else None
-        grad_features = torch.zeros_like(features) if need_feat else None
-        for start, stop in plan.chunks:
-            local, flat, offset, q = plan.pair_enumerator(plan, start, stop, means, precision)
-            if local.numel() == 0:
-                continue
-            n_local = stop - start
-            gidx = plan.order[start:stop]
-            g = torch.exp(-0.5 * q)
-            k = weight_scale.index_select(0, gidx).index_select(0, local)
-            w = k * g
-            crow = _crow_from_counts(torch.bincount(local, minlength=n_local))
-            if need_feat:
-                # dL/de_i = sum_v w_iv dL/dnumer_v: Gaussian-major CSR times the voxel gradient.
-                grad_features[gidx] = _sparse_csr(crow, flat, w, (n_local, total_voxels)) @ grad_numer
-            if not (need_means or need_prec or need_scale):
-                continue
-            # dL/dw_iv = <dL/dnumer_v, e_i> + dL/ddenom_v (a sampled dense-dense product).
-            pattern = _sparse_csr(crow, flat, torch.ones_like(w), (n_local, total_voxels))
-            grad_w = torch.sparse.sampled_addmm(pattern, features[gidx], grad_numer.t(), beta=0.0).values()
-            grad_w = grad_w + grad_denom[flat]
-            if need_scale:
-                grad_scale[gidx] = torch.zeros(n_local, dtype=g.dtype, device=g.device).index_add_(
-                    0, local, grad_w * g
-                )
-            if not (need_means or need_prec):
-                continue
-            # d occ / d g_i = prod_{j != i} (1 - g_j), with exact zero factors counted apart.
-            log_factor, is_zero = _occupancy_factors(g)
-            zeros_here = zero_factors[flat]
-            others = torch.where(
-                is_zero > 0,
-                free_all[flat] * (zeros_here == 1),
-                torch.exp(log_free[flat] - log_factor) * (zeros_here == 0),
+
+@dataclass
+class _VoxelGradients:
+    """Per-voxel quantities of the backward, shared by both paths (V = B * X * Y * Z)."""
+
+    grad_feat: Tensor  # (V, C) dL/dfeat, voxel-major
+    ratio: Tensor  # (V,) occ / denom (0 where denom = 0)
+    grad_dot_avg: Tensor  # (V,) <dL/dfeat, numer / denom>
+    grad_occ_total: Tensor  # (V,) dL/docc through both outputs
+    log_free: Tensor  # (V,) sum of log(1 - g) over the factors g < 1
+    zero_factors: Tensor  # (V,) number of factors g == 1
+    free_all: Tensor  # (V,) exp(log_free)
+
+
+def _backward_kernel(means, precision, weight_scale, features, plan: SplatPlan, t: _VoxelGradients):
+    """dL/d(means, precision, weight_scale, features) with the fused CPU kernel."""
+    grad_features, grad_scale, sums = plan.kernel.backward(
+        means, precision, weight_scale, features, *_kernel_plan_args(plan),
+        t.grad_feat.contiguous(), t.ratio, -t.ratio * t.grad_dot_avg, t.grad_occ_total,
+        t.zero_factors, t.free_all,
+    )  # fmt: skip
+    grad_means = -2.0 * torch.einsum('gab,gb->ga', precision, sums[:, :3])
+    return grad_means, sums[:, 3:].reshape(-1, 3, 3), grad_scale, grad_features
+
+
+def _backward_torch(means, precision, weight_scale, features, plan: SplatPlan, t: _VoxelGradients, needs):
+    """dL/d(means, precision, weight_scale, features), chunk by chunk (pairs recomputed, not stored)."""
+    need_means, need_prec, need_scale, need_feat = needs
+    total_voxels = plan.batch_size * plan.num_voxels
+    grad_numer = t.grad_feat * t.ratio.unsqueeze(1)
+    grad_denom = -t.ratio * t.grad_dot_avg
+    grad_occ_total, log_free, zero_factors, free_all = (
+        t.grad_occ_total,
+        t.log_free,
+        t.zero_factors,
+        t.free_all,
+    )
+    grad_means = torch.zeros_like(means) if need_means else None
+    grad_prec = torch.zeros_like(precision) if need_prec else None
+    grad_scale = torch.zeros_like(weight_scale) if need_scale else None
+    grad_features = torch.zeros_like(features) if need_feat else None
+    for start, stop in plan.chunks:
+        local, flat, offset, q = plan.pair_enumerator(plan, start, stop, means, precision)
+        if local.numel() == 0:
+            continue
+        n_local = stop - start
+        gidx = plan.order[start:stop]
+        g = torch.exp(-0.5 * q)
+        k = weight_scale.index_select(0, gidx).index_select(0, local)
+        w = k * g
+        crow = _crow_from_counts(torch.bincount(local, minlength=n_local))
+        if need_feat:
+            # dL/de_i = sum_v w_iv dL/dnumer_v: Gaussian-major CSR times the voxel gradient.
+            grad_features[gidx] = _sparse_csr(crow, flat, w, (n_local, total_voxels)) @ grad_numer
+        if not (need_means or need_prec or need_scale):
+            continue
+        # dL/dw_iv = <dL/dnumer_v, e_i> + dL/ddenom_v (a sampled dense-dense product).
+        pattern = _sparse_csr(crow, flat, torch.ones_like(w), (n_local, total_voxels))
+        grad_w = torch.sparse.sampled_addmm(pattern, features[gidx], grad_numer.t(), beta=0.0).values()
+        grad_w = grad_w + grad_denom[flat]
+        if need_scale:
+            grad_scale[gidx] = torch.zeros(n_local, dtype=g.dtype, device=g.device).index_add_(
+                0, local, grad_w * g
             )
-            grad_g = grad_occ_total[flat] * others + grad_w * k
-            grad_q = -0.5 * g * grad_g
-            # q = d^T P d with d = x - mu: dq/dmu = -2 P d, dq/dP = d d^T. Sum dq d and dq d d^T
-            # per Gaussian first, then apply P once per Gaussian (no per-pair 3x3 gather).
-            moments = torch.cat(
-                (
-                    grad_q.unsqueeze(1) * offset,
-                    (grad_q.view(-1, 1, 1) * offset.unsqueeze(2) * offset.unsqueeze(1)).flatten(1),
-                ),
-                1,
-            )
-            sums = torch.zeros(n_local, 12, dtype=g.dtype, device=g.device).index_add_(0, local, moments)
-            if need_means:
-                grad_means[gidx] = -2.0 * torch.einsum('gab,gb->ga', precision[gidx], sums[:, :3])
-            if need_prec:
-                grad_prec[gidx] = sums[:, 3:].view(n_local, 3, 3)
-        return grad_means, grad_prec, grad_scale, grad_features, None
+        if not (need_means or need_prec):
+            continue
+        # d occ / d g_i = prod_{j != i} (1 - g_j), with exact zero factors counted apart.
+        log_factor, is_zero = _occupancy_factors(g)
+        zeros_here = zero_factors[flat]
+        others = torch.where(
+            is_zero > 0,
+            free_all[flat] * (zeros_here == 1),
+            torch.exp(log_free[flat] - log_factor) * (zeros_here == 0),
+        )
+        grad_g = grad_occ_total[flat] * others + grad_w * k
+        grad_q = -0.5 * g * grad_g
+        # q = d^T P d with d = x - mu: dq/dmu = -2 P d, dq/dP = d d^T. Sum dq d and dq d d^T
+        # per Gaussian first, then apply P once per Gaussian (no per-pair 3x3 gather).
+        moments = torch.cat(
+            (
+                grad_q.unsqueeze(1) * offset,
+                (grad_q.view(-1, 1, 1) * offset.unsqueeze(2) * offset.unsqueeze(1)).flatten(1),
+            ),
+            1,
+        )
+        sums = torch.zeros(n_local, 12, dtype=g.dtype, device=g.device).index_add_(0, local, moments)
+        if need_means:
+            grad_means[gidx] = -2.0 * torch.einsum('gab,gb->ga', precision[gidx], sums[:, :3])
+        if need_prec:
+            grad_prec[gidx] = sums[:, 3:].view(n_local, 3, 3)
+    return grad_means, grad_prec, grad_scale, grad_features
 
 
 def quaternion_to_rotation(quaternions: Tensor) -> Tensor:
@@ -447,6 +553,8 @@ def gaussian_splat(
     voxel_size: Sequence[float] | Tensor,
     grid_shape: Sequence[int],
     cutoff: float = 3.0,
+    *,
+    backend: str | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Splats feature-bearing 3D Gaussians into a voxel grid (paper eqs. (1)-(2), see module doc).
 
@@ -461,6 +569,9 @@ def gaussian_splat(
         voxel_size: (3,) metres.
         grid_shape: (X, Y, Z) voxels per axis.
         cutoff: Mahalanobis radius beyond which a Gaussian does not contribute (3 = 3 sigma).
+        backend: ``'auto'`` (the fused CPU kernel for CPU tensors where it builds, else the
+            chunked PyTorch path), ``'cpp'`` (the fused kernel, error if unavailable) or
+            ``'torch'``; None reads the ``LAGS_SPLAT_BACKEND`` environment variable (default auto).
 
     Returns:
         occ (B, X, Y, Z) in [0, 1] and feat (B, C, X, Y, Z); float64 if any input is float64,
@@ -488,8 +599,9 @@ def gaussian_splat(
             cov_diag = (rot.square() * scales.square().unsqueeze(-2)).sum(-1)  # Sigma_aa
             lo, size = tight_footprint(means, cov_diag, grid_min_t, voxel_size_t, grid_shape, float(cutoff))
         return splat_with_footprints(
-            means, precision, weight_scale, features, lo, size, grid_min_t, voxel_size_t, grid_shape, cutoff
-        )
+            means, precision, weight_scale, features, lo, size, grid_min_t, voxel_size_t, grid_shape, cutoff,
+            backend=backend,
+        )  # fmt: skip
 
 
 def splat_with_footprints(
@@ -503,7 +615,8 @@ def splat_with_footprints(
     voxel_size: Tensor,
     grid_shape: tuple[int, int, int],
     cutoff: float,
-    pair_enumerator: Callable | None = None,
+    box_scan: bool = False,
+    backend: str | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The splat given per-Gaussian footprint boxes (the dispatch point of the op).
 
@@ -515,22 +628,32 @@ def splat_with_footprints(
         weight_scale: (B, G) ``alpha / (s_x s_y s_z)`` in m^-3. features: (B, G, C).
         lo, size: (B, G, 3) int64 footprint boxes (see :func:`tight_footprint`).
         grid_min, voxel_size: (3,) metres. grid_shape: (X, Y, Z). cutoff: Mahalanobis radius.
-        pair_enumerator: how a chunk's pairs are produced (default :func:`enumerate_pairs`, exact
-            z-intervals); same signature and contract as it.
+        box_scan: False (default): walk each box's (x, y) columns and solve the z-interval inside
+            the cutoff ellipsoid in closed form. True: test every voxel of the box, as a box- or
+            cube-bounded op does (same result, more work; ``tools/benchmark_splat.py`` measures it).
+        backend: see :func:`gaussian_splat`.
 
     Returns:
         occ (B, X, Y, Z), feat (B, C, X, Y, Z).
     """
     bsz, num, channels = features.shape
+    backend = resolve_backend(backend)
+    if backend == 'cpp' and means.device.type != 'cpu':
+        raise ValueError(
+            f"gaussian_splat: backend 'cpp' is the fused CPU kernel; got tensors on {means.device}"
+        )
+    kernel = None
+    if backend != 'torch' and means.device.type == 'cpu':
+        kernel = load_splat_kernel(required=backend == 'cpp')
     plan = build_plan(
-        means, lo, size, grid_min, voxel_size, grid_shape, float(cutoff), channels, pair_enumerator
+        means, lo, size, grid_min, voxel_size, grid_shape, float(cutoff), channels, box_scan, kernel
     )
-    # A fused CUDA/Triton kernel would be dispatched here (on means.is_cuda) behind the same
-    # autograd interface; the sparse pure-PyTorch path below runs on every device.
+    # A fused CUDA/Triton kernel would be dispatched here (on means.is_cuda) behind the same autograd
+    # interface; the chunked sparse PyTorch path runs on every device.
     return _GaussianSplatFunction.apply(
-        means.reshape(bsz * num, 3),
-        precision.reshape(bsz * num, 3, 3),
-        weight_scale.reshape(bsz * num),
-        features.reshape(bsz * num, channels),
+        means.reshape(bsz * num, 3).contiguous(),
+        precision.reshape(bsz * num, 3, 3).contiguous(),
+        weight_scale.reshape(bsz * num).contiguous(),
+        features.reshape(bsz * num, channels).contiguous(),
         plan,
     )
