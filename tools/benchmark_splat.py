@@ -196,6 +196,16 @@ def worker(args):
 
 
 # ------------------------------------------------------------------ driver side
+def linear_fit(points):
+    """Least-squares ``t = fixed + slope * n`` over (n, t) points; also the largest relative residual."""
+    n = torch.tensor([p[0] for p in points], dtype=torch.float64)
+    t = torch.tensor([p[1] for p in points], dtype=torch.float64)
+    design = torch.stack((torch.ones_like(n), n), 1)
+    fixed, slope = torch.linalg.lstsq(design, t.unsqueeze(1)).solution.squeeze(1).tolist()
+    worst = float(((fixed + slope * n - t).abs() / t).max())
+    return fixed, slope, worst
+
+
 def run_worker(args, **kw):
     cmd = [
         sys.executable,
@@ -294,6 +304,7 @@ def main(argv=None):
         print(
             f'{"Gaussians":>10}{"box voxels (M)":>16}{"fwd+bwd s":>11}{"us / Gaussian":>15}{"peak MiB":>10}'
         )
+        measured = []
         for num in counts:
             r = run_worker(args, worker='ours', fine=num, coarse=0)
             p = box_voxels(make_scene(num, 0, 1, 'cpu'), 'ours')
@@ -301,7 +312,14 @@ def main(argv=None):
                 print(f'{num:>10} failed: {r["error"]}')
                 continue
             total = r['forward_s'] + r['backward_s']
+            measured.append((num, total))
             print(f'{num:>10}{p / 1e6:>16.2f}{total:>11.2f}{1e6 * total / num:>15.1f}{r["peak_mib"]:>10.0f}')
+        if len(measured) >= 3:
+            fixed, per_gaussian, worst = linear_fit(measured)
+            print(
+                f'least-squares fit: {fixed:.2f} s (the volume passes, independent of the Gaussians) + '
+                f'{1e6 * per_gaussian:.1f} us per Gaussian; largest deviation from it {100 * worst:.0f}%'
+            )
 
     # 3. window attention memory.
     if not args.skip_wsa:

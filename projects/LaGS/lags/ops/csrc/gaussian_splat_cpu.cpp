@@ -8,7 +8,7 @@
 // pair's contributions go straight into the voxel accumulators. Nothing per pair is stored.
 //
 // Threads own disjoint slabs of grid rows (b * X + x), so no two threads write the same voxel; the
-// per-Gaussian sums of the backward are kept per thread and summed in Python.
+// per-Gaussian sums of the backward are kept per slab and added up at the end.
 
 #include <torch/extension.h>
 
@@ -164,15 +164,16 @@ void forward_impl(const Grid& grid, int64_t batch_size, const torch::Tensor& mea
   });
 }
 
-// Backward: per-thread partial sums per Gaussian of dL/de (T, N, C), dL/dweight_scale (T, N) and the
-// moments (T, N, 12) = sum over pairs of dL/dq * [d, d d^T] with d = x - mu.
+// Backward: per-slab partial sums per Gaussian of dL/de (S, N, C), dL/dweight_scale (S, N) and the
+// moments (S, N, 12) = sum over pairs of dL/dq * [d, d d^T] with d = x - mu.
 template <typename scalar_t>
 void backward_impl(const Grid& grid, int64_t batch_size, const torch::Tensor& means,
                    const torch::Tensor& precision, const torch::Tensor& weight_scale,
                    const torch::Tensor& features, const torch::Tensor& order, const torch::Tensor& lo,
                    const torch::Tensor& size, const torch::Tensor& batch, const torch::Tensor& grad_feat,
                    const torch::Tensor& ratio, const torch::Tensor& grad_denom,
-                   const torch::Tensor& grad_occ_total, const torch::Tensor& zero_factors, const torch::Tensor& free_all,
+                   const torch::Tensor& grad_occ_total, const torch::Tensor& zero_factors,
+                   const torch::Tensor& free_all,
                    torch::Tensor& grad_features, torch::Tensor& grad_scale, torch::Tensor& moments) {
   const int64_t m = order.size(0), n = means.size(0), channels = features.size(1);
   const int64_t* order_p = order.data_ptr<int64_t>();
@@ -189,68 +190,70 @@ void backward_impl(const Grid& grid, int64_t batch_size, const torch::Tensor& me
   const scalar_t* grad_occ_p = grad_occ_total.data_ptr<scalar_t>();
   const scalar_t* zeros_p = zero_factors.data_ptr<scalar_t>();
   const scalar_t* free_p = free_all.data_ptr<scalar_t>();
-  const int64_t threads = grad_features.size(0);
-  at::parallel_for(0, batch_size * grid.nx, 1, [&](int64_t row_begin, int64_t row_end) {
-    const int64_t tid = at::get_thread_num();
-    TORCH_CHECK(tid < threads, "gaussian_splat_cpu: more threads than partial buffers");
-    scalar_t* ge_base = grad_features.data_ptr<scalar_t>() + tid * n * channels;
-    scalar_t* gs_base = grad_scale.data_ptr<scalar_t>() + tid * n;
-    scalar_t* mom_base = moments.data_ptr<scalar_t>() + tid * n * 12;
-    for (int64_t j = 0; j < m; ++j) {
-      const int64_t gi = order_p[j];
-      const scalar_t k = k_p[gi];
-      const scalar_t* e = feat_p + gi * channels;
-      scalar_t* ge = ge_base + gi * channels;
-      scalar_t scale_sum = 0;
-      scalar_t mom[12] = {0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
-      for_each_pair<scalar_t>(
-          grid, mu_p + 3 * gi, prec_p + 9 * gi, batch_p[j], lo_p + 3 * j, size_p + 3 * j, row_begin,
-          row_end, [&](int64_t v, scalar_t dx, scalar_t dy, scalar_t dz, scalar_t q) {
-            const scalar_t g = std::exp(scalar_t(-0.5) * q);
-            const scalar_t w = k * g;
-            const scalar_t r = ratio_p[v];
-            const scalar_t* gf = grad_feat_p + v * channels;
-            // dL/dnumer_v = r * dL/dfeat_v: dL/de_i += w dL/dnumer_v, <dL/dnumer_v, e_i> in one pass.
-            const scalar_t wr = w * r;
-            // The dot product runs on kLanes independent partial sums: one accumulator would chain
-            // every add on the previous one (latency-bound, ~3x slower at C = 256).
-            scalar_t lanes[kLanes] = {};
-            int64_t c = 0;
-            for (; c + kLanes <= channels; c += kLanes) {
-#pragma omp simd
-              for (int l = 0; l < kLanes; ++l) {
-                ge[c + l] += wr * gf[c + l];
-                lanes[l] += e[c + l] * gf[c + l];
+  // One partial buffer per slab of rows (not per thread id): correct whatever the threading runtime.
+  const int64_t slabs = grad_features.size(0), rows = batch_size * grid.nx;
+  at::parallel_for(0, slabs, 1, [&](int64_t slab_begin, int64_t slab_end) {
+    for (int64_t slab = slab_begin; slab < slab_end; ++slab) {
+      const int64_t row_begin = rows * slab / slabs, row_end = rows * (slab + 1) / slabs;
+      scalar_t* ge_base = grad_features.data_ptr<scalar_t>() + slab * n * channels;
+      scalar_t* gs_base = grad_scale.data_ptr<scalar_t>() + slab * n;
+      scalar_t* mom_base = moments.data_ptr<scalar_t>() + slab * n * 12;
+      for (int64_t j = 0; j < m; ++j) {
+        const int64_t gi = order_p[j];
+        const scalar_t k = k_p[gi];
+        const scalar_t* e = feat_p + gi * channels;
+        scalar_t* ge = ge_base + gi * channels;
+        scalar_t scale_sum = 0;
+        scalar_t mom[12] = {0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
+        for_each_pair<scalar_t>(
+            grid, mu_p + 3 * gi, prec_p + 9 * gi, batch_p[j], lo_p + 3 * j, size_p + 3 * j, row_begin,
+            row_end, [&](int64_t v, scalar_t dx, scalar_t dy, scalar_t dz, scalar_t q) {
+              const scalar_t g = std::exp(scalar_t(-0.5) * q);
+              const scalar_t w = k * g;
+              const scalar_t r = ratio_p[v];
+              const scalar_t* gf = grad_feat_p + v * channels;
+              // dL/dnumer_v = r * dL/dfeat_v: dL/de_i += w dL/dnumer_v, <dL/dnumer_v, e_i> in one pass.
+              const scalar_t wr = w * r;
+              // The dot product runs on kLanes independent partial sums: one accumulator would chain
+              // every add on the previous one (latency-bound, ~3x slower at C = 256).
+              scalar_t lanes[kLanes] = {};
+              int64_t c = 0;
+              for (; c + kLanes <= channels; c += kLanes) {
+  #pragma omp simd
+                for (int l = 0; l < kLanes; ++l) {
+                  ge[c + l] += wr * gf[c + l];
+                  lanes[l] += e[c + l] * gf[c + l];
+                }
               }
-            }
-            scalar_t dot = 0;
-            for (; c < channels; ++c) {
-              ge[c] += wr * gf[c];
-              dot += e[c] * gf[c];
-            }
-            for (int l = 0; l < kLanes; ++l) dot += lanes[l];
-            const scalar_t grad_w = r * dot + grad_denom_p[v];
-            scale_sum += grad_w * g;
-            // d occ / d g_i = prod_{j != i} (1 - g_j), exact zero factors counted apart. For g < 1 it is
-            // prod_j (1 - g_j) / (1 - g_i): 1 - g is exact for g >= 1/2 (Sterbenz), so the division
-            // is as accurate as exp(log_free - log1p(-g)) and avoids two transcendentals per pair.
-            const scalar_t zeros_here = zeros_p[v];
-            scalar_t others;
-            if (g >= 1) {
-              others = zeros_here == 1 ? free_p[v] : scalar_t(0);
-            } else {
-              others = zeros_here == 0 ? free_p[v] / (scalar_t(1) - g) : scalar_t(0);
-            }
-            const scalar_t grad_g = grad_occ_p[v] * others + grad_w * k;
-            const scalar_t grad_q = scalar_t(-0.5) * g * grad_g;
-            const scalar_t d[3] = {dx, dy, dz};
-            for (int a = 0; a < 3; ++a) {
-              mom[a] += grad_q * d[a];
-              for (int b = 0; b < 3; ++b) mom[3 + 3 * a + b] += grad_q * d[a] * d[b];
-            }
-          });
-      gs_base[gi] += scale_sum;
-      for (int a = 0; a < 12; ++a) mom_base[gi * 12 + a] += mom[a];
+              scalar_t dot = 0;
+              for (; c < channels; ++c) {
+                ge[c] += wr * gf[c];
+                dot += e[c] * gf[c];
+              }
+              for (int l = 0; l < kLanes; ++l) dot += lanes[l];
+              const scalar_t grad_w = r * dot + grad_denom_p[v];
+              scale_sum += grad_w * g;
+              // d occ / d g_i = prod_{j != i} (1 - g_j), exact zero factors counted apart. For g < 1 it is
+              // prod_j (1 - g_j) / (1 - g_i): 1 - g is exact for g >= 1/2 (Sterbenz), so the division
+              // is as accurate as exp(log_free - log1p(-g)) and avoids two transcendentals per pair.
+              const scalar_t zeros_here = zeros_p[v];
+              scalar_t others;
+              if (g >= 1) {
+                others = zeros_here == 1 ? free_p[v] : scalar_t(0);
+              } else {
+                others = zeros_here == 0 ? free_p[v] / (scalar_t(1) - g) : scalar_t(0);
+              }
+              const scalar_t grad_g = grad_occ_p[v] * others + grad_w * k;
+              const scalar_t grad_q = scalar_t(-0.5) * g * grad_g;
+              const scalar_t d[3] = {dx, dy, dz};
+              for (int a = 0; a < 3; ++a) {
+                mom[a] += grad_q * d[a];
+                for (int b = 0; b < 3; ++b) mom[3 + 3 * a + b] += grad_q * d[a] * d[b];
+              }
+            });
+        gs_base[gi] += scale_sum;
+        for (int a = 0; a < 12; ++a) mom_base[gi * 12 + a] += mom[a];
+      }
     }
   });
 }
@@ -280,7 +283,8 @@ std::vector<torch::Tensor> splat_backward(
     torch::Tensor means, torch::Tensor precision, torch::Tensor weight_scale, torch::Tensor features,
     torch::Tensor order, torch::Tensor lo, torch::Tensor size, torch::Tensor batch, int64_t batch_size,
     std::vector<int64_t> grid_shape, std::vector<double> grid_min, std::vector<double> voxel_size,
-    double cutoff, double pad, bool box_scan, torch::Tensor grad_feat, torch::Tensor ratio, torch::Tensor grad_denom,
+    double cutoff, double pad, bool box_scan, torch::Tensor grad_feat, torch::Tensor ratio,
+    torch::Tensor grad_denom,
     torch::Tensor grad_occ_total, torch::Tensor zero_factors, torch::Tensor free_all) {
   check_inputs(means, precision, weight_scale, features, order, lo, size);
   const Grid grid = make_grid(grid_shape, grid_min, voxel_size, cutoff, pad, box_scan);
@@ -292,11 +296,11 @@ std::vector<torch::Tensor> splat_backward(
     TORCH_CHECK(t->is_contiguous() && t->numel() == voxels && t->scalar_type() == means.scalar_type(),
                 "gaussian_splat_cpu: per-voxel tensors must be contiguous (V,) of the input dtype");
   }
-  const int64_t threads = at::get_num_threads();
+  const int64_t slabs = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), batch_size * grid.nx));
   const int64_t n = means.size(0);
-  auto grad_features = torch::zeros({threads, n, features.size(1)}, means.options());
-  auto grad_scale = torch::zeros({threads, n}, means.options());
-  auto moments = torch::zeros({threads, n, 12}, means.options());
+  auto grad_features = torch::zeros({slabs, n, features.size(1)}, means.options());
+  auto grad_scale = torch::zeros({slabs, n}, means.options());
+  auto moments = torch::zeros({slabs, n, 12}, means.options());
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "gaussian_splat_cpu_backward", [&] {
     backward_impl<scalar_t>(grid, batch_size, means, precision, weight_scale, features, order, lo, size,
                             batch, grad_feat, ratio, grad_denom, grad_occ_total, zero_factors, free_all,
