@@ -46,3 +46,14 @@ def test_splatter_runs_in_float32_under_bf16_autocast():
 def test_bad_geometry_raises():
     with pytest.raises(ValueError, match='whole number'):
         GaussianSplatter(occ_range=(0.0, 0.0, 0.0, 1.5, 1.6, 0.8), voxel_size=(0.4, 0.4, 0.4))
+
+
+def test_backend_is_configurable_and_engines_agree():
+    geometry = dict(occ_range=(0.0, 0.0, 0.0, 1.6, 1.6, 0.8), voxel_size=(0.4, 0.4, 0.4))
+    args = gaussians(torch.float64)
+    fused = GaussianSplatter(**geometry, backend='cpp')(*args)
+    chunked = GaussianSplatter(**geometry, backend='torch')(*args)
+    for a, b in zip(fused, chunked):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13)
+    with pytest.raises(ValueError, match="backend must be one of.*'fused'"):
+        GaussianSplatter(**geometry, backend='fused')

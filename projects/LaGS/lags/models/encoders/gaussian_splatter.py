@@ -8,6 +8,7 @@ from mmengine.model import BaseModule
 from torch import Tensor
 
 from lags import ops
+from lags.ops.cpu_kernels import resolve_backend
 
 from ..layers.defaults import OCC3D_RANGE, OCC3D_VOXEL_SIZE
 
@@ -23,6 +24,9 @@ class GaussianSplatter(BaseModule):
         occ_range (Sequence[float]): (x_min, y_min, z_min, x_max, y_max, z_max) metres.
         voxel_size (Sequence[float]): (3,) metres (paper: 0.4).
         cutoff (float): Mahalanobis truncation radius (paper: 3).
+        backend (str, optional): engine of the splat: ``'auto'`` (fused CPU kernel on CPU, chunked
+            PyTorch elsewhere), ``'cpp'`` or ``'torch'``; None (default) reads the
+            ``LAGS_SPLAT_BACKEND`` environment variable. All give the same result (docs/ops.md).
     """
 
     def __init__(
@@ -30,9 +34,13 @@ class GaussianSplatter(BaseModule):
         occ_range: Sequence[float] = OCC3D_RANGE,
         voxel_size: Sequence[float] = OCC3D_VOXEL_SIZE,
         cutoff: float = 3.0,
+        backend: str | None = None,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
+        if backend is not None:
+            resolve_backend(backend)  # a typo fails when the model is built, not at the first splat
+        self.backend = backend
         if len(occ_range) != 6 or len(voxel_size) != 3:
             raise ValueError(f'occ_range needs 6 values and voxel_size 3, got {occ_range} and {voxel_size}')
         shape = [round((occ_range[i + 3] - occ_range[i]) / voxel_size[i]) for i in range(3)]
@@ -73,4 +81,5 @@ class GaussianSplatter(BaseModule):
                 self.voxel_size.to(dtype),
                 self.grid_shape,
                 cutoff=self.cutoff,
+                backend=self.backend,
             )
