@@ -119,47 +119,62 @@ void check_inputs(const torch::Tensor& means, const torch::Tensor& precision,
   }
 }
 
+// The Gaussians of one call, as raw pointers: inputs indexed by the flat Gaussian index gi, the plan's
+// footprint boxes by the position j in the plan's order.
+template <typename scalar_t>
+struct Gaussians {
+  int64_t count, planned, channels;  // N inputs, M planned (non-empty boxes), C
+  const int64_t *order, *lo, *size, *batch;
+  const scalar_t *means, *precision, *weight_scale, *features;
+
+  Gaussians(const torch::Tensor& means_t, const torch::Tensor& precision_t,
+            const torch::Tensor& weight_scale_t, const torch::Tensor& features_t,
+            const torch::Tensor& order_t, const torch::Tensor& lo_t, const torch::Tensor& size_t,
+            const torch::Tensor& batch_t)
+      : count(means_t.size(0)), planned(order_t.size(0)), channels(features_t.size(1)),
+        order(order_t.data_ptr<int64_t>()), lo(lo_t.data_ptr<int64_t>()),
+        size(size_t.data_ptr<int64_t>()), batch(batch_t.data_ptr<int64_t>()),
+        means(means_t.data_ptr<scalar_t>()), precision(precision_t.data_ptr<scalar_t>()),
+        weight_scale(weight_scale_t.data_ptr<scalar_t>()), features(features_t.data_ptr<scalar_t>()) {}
+
+  // The pairs of the j-th planned Gaussian within grid rows [row_begin, row_end), see for_each_pair.
+  template <typename Visit>
+  void pairs(const Grid& grid, int64_t j, int64_t row_begin, int64_t row_end, Visit&& visit) const {
+    const int64_t gi = order[j];
+    for_each_pair<scalar_t>(grid, means + 3 * gi, precision + 9 * gi, batch[j], lo + 3 * j, size + 3 * j,
+                            row_begin, row_end, visit);
+  }
+};
+
 // Forward sums per voxel: log_free (sum log(1 - g) over g < 1), zero_factors (count of g == 1),
 // denom (sum w), numer (V, C) (sum w e). All outputs are zero-initialised by the caller.
 template <typename scalar_t>
-void forward_impl(const Grid& grid, int64_t batch_size, const torch::Tensor& means,
-                  const torch::Tensor& precision, const torch::Tensor& weight_scale,
-                  const torch::Tensor& features, const torch::Tensor& order, const torch::Tensor& lo,
-                  const torch::Tensor& size, const torch::Tensor& batch, torch::Tensor& log_free,
-                  torch::Tensor& zero_factors, torch::Tensor& denom, torch::Tensor& numer) {
-  const int64_t m = order.size(0), channels = features.size(1);
-  const int64_t* order_p = order.data_ptr<int64_t>();
-  const int64_t* lo_p = lo.data_ptr<int64_t>();
-  const int64_t* size_p = size.data_ptr<int64_t>();
-  const int64_t* batch_p = batch.data_ptr<int64_t>();
-  const scalar_t* mu_p = means.data_ptr<scalar_t>();
-  const scalar_t* prec_p = precision.data_ptr<scalar_t>();
-  const scalar_t* k_p = weight_scale.data_ptr<scalar_t>();
-  const scalar_t* feat_p = features.data_ptr<scalar_t>();
+void forward_impl(const Grid& grid, int64_t batch_size, const Gaussians<scalar_t>& gs,
+                  torch::Tensor& log_free, torch::Tensor& zero_factors, torch::Tensor& denom,
+                  torch::Tensor& numer) {
+  const int64_t channels = gs.channels;
   scalar_t* log_free_p = log_free.data_ptr<scalar_t>();
   scalar_t* zeros_p = zero_factors.data_ptr<scalar_t>();
   scalar_t* denom_p = denom.data_ptr<scalar_t>();
   scalar_t* numer_p = numer.data_ptr<scalar_t>();
   at::parallel_for(0, batch_size * grid.nx, 1, [&](int64_t row_begin, int64_t row_end) {
-    for (int64_t j = 0; j < m; ++j) {
-      const int64_t gi = order_p[j];
-      const scalar_t k = k_p[gi];
-      const scalar_t* e = feat_p + gi * channels;
-      for_each_pair<scalar_t>(
-          grid, mu_p + 3 * gi, prec_p + 9 * gi, batch_p[j], lo_p + 3 * j, size_p + 3 * j, row_begin,
-          row_end, [&](int64_t v, scalar_t, scalar_t, scalar_t, scalar_t q) {
-            const scalar_t g = std::exp(scalar_t(-0.5) * q);
-            if (g >= 1) {
-              zeros_p[v] += 1;
-            } else {
-              log_free_p[v] += std::log1p(-g);
-            }
-            const scalar_t w = k * g;
-            denom_p[v] += w;
-            scalar_t* out = numer_p + v * channels;
+    for (int64_t j = 0; j < gs.planned; ++j) {
+      const int64_t gi = gs.order[j];
+      const scalar_t k = gs.weight_scale[gi];
+      const scalar_t* e = gs.features + gi * channels;
+      gs.pairs(grid, j, row_begin, row_end, [&](int64_t v, scalar_t, scalar_t, scalar_t, scalar_t q) {
+        const scalar_t g = std::exp(scalar_t(-0.5) * q);
+        if (g >= 1) {
+          zeros_p[v] += 1;
+        } else {
+          log_free_p[v] += std::log1p(-g);
+        }
+        const scalar_t w = k * g;
+        denom_p[v] += w;
+        scalar_t* out = numer_p + v * channels;
 #pragma omp simd
-            for (int64_t c = 0; c < channels; ++c) out[c] += w * e[c];
-          });
+        for (int64_t c = 0; c < channels; ++c) out[c] += w * e[c];
+      });
     }
   });
 }
@@ -167,23 +182,13 @@ void forward_impl(const Grid& grid, int64_t batch_size, const torch::Tensor& mea
 // Backward: per-slab partial sums per Gaussian of dL/de (S, N, C), dL/dweight_scale (S, N) and the
 // moments (S, N, 12) = sum over pairs of dL/dq * [d, d d^T] with d = x - mu.
 template <typename scalar_t>
-void backward_impl(const Grid& grid, int64_t batch_size, const torch::Tensor& means,
-                   const torch::Tensor& precision, const torch::Tensor& weight_scale,
-                   const torch::Tensor& features, const torch::Tensor& order, const torch::Tensor& lo,
-                   const torch::Tensor& size, const torch::Tensor& batch, const torch::Tensor& grad_feat,
+void backward_impl(const Grid& grid, int64_t batch_size, const Gaussians<scalar_t>& gs,
+                   const torch::Tensor& grad_feat,
                    const torch::Tensor& ratio, const torch::Tensor& grad_denom,
                    const torch::Tensor& grad_occ_total, const torch::Tensor& zero_factors,
                    const torch::Tensor& free_all,
                    torch::Tensor& grad_features, torch::Tensor& grad_scale, torch::Tensor& moments) {
-  const int64_t m = order.size(0), n = means.size(0), channels = features.size(1);
-  const int64_t* order_p = order.data_ptr<int64_t>();
-  const int64_t* lo_p = lo.data_ptr<int64_t>();
-  const int64_t* size_p = size.data_ptr<int64_t>();
-  const int64_t* batch_p = batch.data_ptr<int64_t>();
-  const scalar_t* mu_p = means.data_ptr<scalar_t>();
-  const scalar_t* prec_p = precision.data_ptr<scalar_t>();
-  const scalar_t* k_p = weight_scale.data_ptr<scalar_t>();
-  const scalar_t* feat_p = features.data_ptr<scalar_t>();
+  const int64_t n = gs.count, channels = gs.channels;
   const scalar_t* grad_feat_p = grad_feat.data_ptr<scalar_t>();
   const scalar_t* ratio_p = ratio.data_ptr<scalar_t>();
   const scalar_t* grad_denom_p = grad_denom.data_ptr<scalar_t>();
@@ -196,62 +201,61 @@ void backward_impl(const Grid& grid, int64_t batch_size, const torch::Tensor& me
     for (int64_t slab = slab_begin; slab < slab_end; ++slab) {
       const int64_t row_begin = rows * slab / slabs, row_end = rows * (slab + 1) / slabs;
       scalar_t* ge_base = grad_features.data_ptr<scalar_t>() + slab * n * channels;
-      scalar_t* gs_base = grad_scale.data_ptr<scalar_t>() + slab * n;
+      scalar_t* scale_base = grad_scale.data_ptr<scalar_t>() + slab * n;
       scalar_t* mom_base = moments.data_ptr<scalar_t>() + slab * n * 12;
-      for (int64_t j = 0; j < m; ++j) {
-        const int64_t gi = order_p[j];
-        const scalar_t k = k_p[gi];
-        const scalar_t* e = feat_p + gi * channels;
+      for (int64_t j = 0; j < gs.planned; ++j) {
+        const int64_t gi = gs.order[j];
+        const scalar_t k = gs.weight_scale[gi];
+        const scalar_t* e = gs.features + gi * channels;
         scalar_t* ge = ge_base + gi * channels;
         scalar_t scale_sum = 0;
         scalar_t mom[12] = {0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
-        for_each_pair<scalar_t>(
-            grid, mu_p + 3 * gi, prec_p + 9 * gi, batch_p[j], lo_p + 3 * j, size_p + 3 * j, row_begin,
-            row_end, [&](int64_t v, scalar_t dx, scalar_t dy, scalar_t dz, scalar_t q) {
-              const scalar_t g = std::exp(scalar_t(-0.5) * q);
-              const scalar_t w = k * g;
-              const scalar_t r = ratio_p[v];
-              const scalar_t* gf = grad_feat_p + v * channels;
-              // dL/dnumer_v = r * dL/dfeat_v: dL/de_i += w dL/dnumer_v, <dL/dnumer_v, e_i> in one pass.
-              const scalar_t wr = w * r;
-              // The dot product runs on kLanes independent partial sums: one accumulator would chain
-              // every add on the previous one (latency-bound, ~3x slower at C = 256).
-              scalar_t lanes[kLanes] = {};
-              int64_t c = 0;
-              for (; c + kLanes <= channels; c += kLanes) {
-  #pragma omp simd
-                for (int l = 0; l < kLanes; ++l) {
-                  ge[c + l] += wr * gf[c + l];
-                  lanes[l] += e[c + l] * gf[c + l];
-                }
-              }
-              scalar_t dot = 0;
-              for (; c < channels; ++c) {
-                ge[c] += wr * gf[c];
-                dot += e[c] * gf[c];
-              }
-              for (int l = 0; l < kLanes; ++l) dot += lanes[l];
-              const scalar_t grad_w = r * dot + grad_denom_p[v];
-              scale_sum += grad_w * g;
-              // d occ / d g_i = prod_{j != i} (1 - g_j), exact zero factors counted apart. For g < 1 it is
-              // prod_j (1 - g_j) / (1 - g_i): 1 - g is exact for g >= 1/2 (Sterbenz), so the division
-              // is as accurate as exp(log_free - log1p(-g)) and avoids two transcendentals per pair.
-              const scalar_t zeros_here = zeros_p[v];
-              scalar_t others;
-              if (g >= 1) {
-                others = zeros_here == 1 ? free_p[v] : scalar_t(0);
-              } else {
-                others = zeros_here == 0 ? free_p[v] / (scalar_t(1) - g) : scalar_t(0);
-              }
-              const scalar_t grad_g = grad_occ_p[v] * others + grad_w * k;
-              const scalar_t grad_q = scalar_t(-0.5) * g * grad_g;
-              const scalar_t d[3] = {dx, dy, dz};
-              for (int a = 0; a < 3; ++a) {
-                mom[a] += grad_q * d[a];
-                for (int b = 0; b < 3; ++b) mom[3 + 3 * a + b] += grad_q * d[a] * d[b];
-              }
-            });
-        gs_base[gi] += scale_sum;
+        auto visit = [&](int64_t v, scalar_t dx, scalar_t dy, scalar_t dz, scalar_t q) {
+          const scalar_t g = std::exp(scalar_t(-0.5) * q);
+          const scalar_t w = k * g;
+          const scalar_t r = ratio_p[v];
+          const scalar_t* gf = grad_feat_p + v * channels;
+          // dL/dnumer_v = r * dL/dfeat_v: dL/de_i += w dL/dnumer_v, <dL/dnumer_v, e_i> in one pass.
+          const scalar_t wr = w * r;
+          // The dot product runs on kLanes independent partial sums: one accumulator would chain
+          // every add on the previous one (latency-bound, ~3x slower at C = 256).
+          scalar_t lanes[kLanes] = {};
+          int64_t c = 0;
+          for (; c + kLanes <= channels; c += kLanes) {
+#pragma omp simd
+            for (int l = 0; l < kLanes; ++l) {
+              ge[c + l] += wr * gf[c + l];
+              lanes[l] += e[c + l] * gf[c + l];
+            }
+          }
+          scalar_t dot = 0;
+          for (; c < channels; ++c) {
+            ge[c] += wr * gf[c];
+            dot += e[c] * gf[c];
+          }
+          for (int l = 0; l < kLanes; ++l) dot += lanes[l];
+          const scalar_t grad_w = r * dot + grad_denom_p[v];
+          scale_sum += grad_w * g;
+          // d occ / d g_i = prod_{j != i} (1 - g_j), exact zero factors counted apart. For g < 1 it is
+          // prod_j (1 - g_j) / (1 - g_i): 1 - g is exact for g >= 1/2 (Sterbenz), so the division
+          // is as accurate as exp(log_free - log1p(-g)) and avoids two transcendentals per pair.
+          const scalar_t zeros_here = zeros_p[v];
+          scalar_t others;
+          if (g >= 1) {
+            others = zeros_here == 1 ? free_p[v] : scalar_t(0);
+          } else {
+            others = zeros_here == 0 ? free_p[v] / (scalar_t(1) - g) : scalar_t(0);
+          }
+          const scalar_t grad_g = grad_occ_p[v] * others + grad_w * k;
+          const scalar_t grad_q = scalar_t(-0.5) * g * grad_g;
+          const scalar_t d[3] = {dx, dy, dz};
+          for (int a = 0; a < 3; ++a) {
+            mom[a] += grad_q * d[a];
+            for (int b = 0; b < 3; ++b) mom[3 + 3 * a + b] += grad_q * d[a] * d[b];
+          }
+        };
+        gs.pairs(grid, j, row_begin, row_end, visit);
+        scale_base[gi] += scale_sum;
         for (int a = 0; a < 12; ++a) mom_base[gi * 12 + a] += mom[a];
       }
     }
@@ -273,8 +277,8 @@ std::vector<torch::Tensor> splat_forward(torch::Tensor means, torch::Tensor prec
   auto denom = torch::zeros({voxels}, means.options());
   auto numer = torch::zeros({voxels, features.size(1)}, means.options());
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "gaussian_splat_cpu_forward", [&] {
-    forward_impl<scalar_t>(grid, batch_size, means, precision, weight_scale, features, order, lo, size,
-                           batch, log_free, zero_factors, denom, numer);
+    const Gaussians<scalar_t> gs(means, precision, weight_scale, features, order, lo, size, batch);
+    forward_impl<scalar_t>(grid, batch_size, gs, log_free, zero_factors, denom, numer);
   });
   return {log_free, zero_factors, denom, numer};
 }
@@ -302,9 +306,9 @@ std::vector<torch::Tensor> splat_backward(
   auto grad_scale = torch::zeros({slabs, n}, means.options());
   auto moments = torch::zeros({slabs, n, 12}, means.options());
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "gaussian_splat_cpu_backward", [&] {
-    backward_impl<scalar_t>(grid, batch_size, means, precision, weight_scale, features, order, lo, size,
-                            batch, grad_feat, ratio, grad_denom, grad_occ_total, zero_factors, free_all,
-                            grad_features, grad_scale, moments);
+    const Gaussians<scalar_t> gs(means, precision, weight_scale, features, order, lo, size, batch);
+    backward_impl<scalar_t>(grid, batch_size, gs, grad_feat, ratio, grad_denom, grad_occ_total,
+                            zero_factors, free_all, grad_features, grad_scale, moments);
   });
   return {grad_features.sum(0), grad_scale.sum(0), moments.sum(0)};
 }
