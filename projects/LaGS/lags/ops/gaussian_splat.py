@@ -18,13 +18,14 @@ ratio there is taken as zero). ``Sigma_i = R_i diag(s_i)^2 R_i^T`` with ``R_i`` 
 normalised quaternion ``(w, x, y, z)``.
 
 Why it is written here: GaussianFormer-2's op (the one the paper extends) is a CUDA-only occupancy
-splat; mmcv and mmdet3d have none. This is the pure-PyTorch path that runs everywhere. Its cost and
-memory follow the Gaussians' footprints: each Gaussian is bounded by its own tight axis-aligned box
-(half-extent ``cutoff * sqrt(Sigma_aa)`` along axis ``a``, the exact bounding box of its cutoff
-ellipsoid), the candidate (Gaussian, voxel) pairs of that box are enumerated in chunks, pairs beyond
-the cutoff are dropped, and the C-wide work runs as CSR sparse products (no Gaussians x voxels
-tensor, no pair x C tensor). An explicit backward recomputes the pairs chunk by chunk instead of
-storing them. Geometry runs in float32 (float64 if any input is float64), also under autocast.
+splat; mmcv and mmdet3d have none. Cost and memory follow the Gaussians' footprints: each Gaussian is
+bounded by its own tight axis-aligned box (half-extent ``cutoff * sqrt(Sigma_aa)`` along axis ``a``,
+the exact bounding box of its cutoff ellipsoid) whose columns are walked with the z-interval inside
+the ellipsoid solved in closed form (no Gaussians x voxels tensor, no pair x C tensor). Two engines
+compute the same sums: the chunked pure-PyTorch path here (runs everywhere; a chunk's pairs as
+tensors, C-wide work as CSR sparse products, an explicit backward that recomputes the pairs) and the
+fused CPU kernel of ``csrc/gaussian_splat_cpu.cpp`` (default for CPU tensors, see cpu_kernels.py).
+Geometry runs in float32 (float64 if any input is float64), also under autocast.
 """
 
 from __future__ import annotations
