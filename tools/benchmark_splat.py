@@ -39,7 +39,7 @@ import torch
 
 from lags.ops import gaussian_splat, sliding_window_attention
 from lags.ops.cpu_kernels import load_splat_kernel
-from lags.ops.gaussian_splat import quaternion_to_rotation, splat_with_footprints, tight_footprint
+from lags.ops.gaussian_splat import cube_footprint, gaussian_precision, splat_with_footprints, tight_footprint
 
 GRID_MIN = (-40.0, -40.0, -1.0)
 VOXEL = 0.4
@@ -67,27 +67,16 @@ def make_scene(num_fine, num_coarse, channels, device, seed=0):
     return [t.to(device).requires_grad_() for t in (means, scales, rotations, opacities, features)]
 
 
-def cube_boxes(means, scales, grid_min, voxel_size, grid_shape, cutoff):
-    """Cube of radius ceil(cutoff * largest scale / voxel) voxels around the centre voxel."""
-    radius = torch.ceil(cutoff * scales.max(-1, keepdim=True).values / voxel_size)
-    centre = torch.floor((means - grid_min) / voxel_size)
-    limit = torch.tensor(grid_shape, dtype=means.dtype, device=means.device)
-    first = torch.minimum((centre - radius).clamp(min=0), limit)
-    last = torch.maximum(torch.minimum(centre + radius, limit - 1), first - 1)
-    return first.long(), (last - first + 1).long()
-
-
 def cube_bounded_splat(
     means, scales, rotations, opacities, features, grid_min, voxel_size, grid_shape, cutoff, backend=None
 ):
     """The baseline: eqs. (1)-(2) over cube footprints, every voxel of the cube tested."""
-    rot = quaternion_to_rotation(rotations)
-    precision = (rot / scales.square().unsqueeze(-2)) @ rot.transpose(-1, -2)
+    precision, _ = gaussian_precision(scales, rotations)
     weight_scale = opacities / scales.prod(-1)
     gmin = torch.tensor(grid_min, dtype=means.dtype, device=means.device)
     vsize = torch.tensor(voxel_size, dtype=means.dtype, device=means.device)
     with torch.no_grad():
-        lo, size = cube_boxes(means, scales, gmin, vsize, grid_shape, cutoff)
+        lo, size = cube_footprint(means, scales, gmin, vsize, grid_shape, cutoff)
     return splat_with_footprints(
         means, precision, weight_scale, features, lo, size, gmin, vsize, grid_shape, cutoff,
         box_scan=True, backend=backend,
@@ -100,11 +89,11 @@ def box_voxels(inputs, kind):
     gmin = torch.tensor(GRID_MIN)
     vsize = torch.full((3,), VOXEL)
     if kind == 'cube':
-        _, size = cube_boxes(means, scales, gmin, vsize, GRID_SHAPE, CUTOFF)
+        _, size = cube_footprint(means, scales, gmin, vsize, GRID_SHAPE, CUTOFF)
     else:
-        rot = quaternion_to_rotation(rotations)
-        cov_diag = (rot.square() * scales.square().unsqueeze(-2)).sum(-1)
-        _, size = tight_footprint(means, cov_diag, gmin, vsize, GRID_SHAPE, CUTOFF)
+        _, size = tight_footprint(
+            means, gaussian_precision(scales, rotations)[1], gmin, vsize, GRID_SHAPE, CUTOFF
+        )
     return int(size.prod(-1).sum())
 
 

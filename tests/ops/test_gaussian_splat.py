@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from lags.ops import gaussian_splat
 from lags.ops.cpu_kernels import BACKEND_ENV, load_splat_kernel
-from lags.ops.gaussian_splat import tight_footprint
+from lags.ops.gaussian_splat import cube_footprint, gaussian_precision, tight_footprint
 
 F64 = torch.float64
 GRID_MIN = (-1.0, -0.5, 0.2)
@@ -279,6 +279,34 @@ def test_tight_footprint_is_the_ellipsoid_bounding_box():
         torch.tensor([[0.1, 5.25, -9.0]], dtype=F64), cov_diag, grid_min, voxel, (40,) * 3, 3.0
     )
     assert lo[0, 0] == 0 and size[0, 2] == 0
+
+
+def test_gaussian_precision_inverts_the_covariance():
+    gen = torch.Generator().manual_seed(14)
+    scales = 0.1 + torch.rand(5, 3, generator=gen, dtype=F64)
+    quat = torch.randn(5, 4, generator=gen, dtype=F64)
+    rot = rotation_by_conjugation(quat)
+    cov = rot @ torch.diag_embed(scales.square()) @ rot.transpose(1, 2)
+    precision, cov_diag = gaussian_precision(scales, quat)
+    torch.testing.assert_close(precision @ cov, torch.eye(3, dtype=F64).expand(5, 3, 3))
+    torch.testing.assert_close(cov_diag, torch.diagonal(cov, dim1=-2, dim2=-1))
+
+
+def test_cube_footprint_is_the_largest_scale_cube():
+    grid_min = torch.zeros(3, dtype=F64)
+    voxel = torch.full((3,), 0.5, dtype=F64)
+    mean = torch.tensor([[5.25, 5.25, 5.25]], dtype=F64)  # centre of voxel (10, 10, 10)
+    # radius ceil(3 * 0.4 / 0.5) = 3 voxels on every axis, whatever the other scales.
+    lo, size = cube_footprint(
+        mean, torch.tensor([[0.4, 0.1, 0.05]], dtype=F64), grid_min, voxel, (40,) * 3, 3.0
+    )
+    assert lo.tolist() == [[7, 7, 7]] and size.tolist() == [[7, 7, 7]]
+    # Clipped at the border (x), empty when wholly outside (z).
+    lo, size = cube_footprint(
+        torch.tensor([[0.3, 5.25, -9.0]], dtype=F64), torch.tensor([[0.4, 0.4, 0.4]], dtype=F64),
+        grid_min, voxel, (40,) * 3, 3.0,
+    )  # fmt: skip
+    assert lo[0, 0] == 0 and size[0, 0] == 4 and size[0, 2] == 0
 
 
 @pytest.mark.parametrize(

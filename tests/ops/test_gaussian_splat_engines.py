@@ -9,7 +9,7 @@ import torch
 
 from lags.ops import gaussian_splat
 from lags.ops.cpu_kernels import BACKEND_ENV, load_splat_kernel, resolve_backend
-from lags.ops.gaussian_splat import quaternion_to_rotation, splat_with_footprints, tight_footprint
+from lags.ops.gaussian_splat import cube_footprint, gaussian_precision, splat_with_footprints, tight_footprint
 
 from .test_gaussian_splat import GRID_MIN, SHAPE, VOXEL, dense_reference, random_gaussians
 
@@ -30,30 +30,19 @@ def _outputs_and_grads(fn, inputs, seed=0):
     return (occ.detach(), feat.detach(), *grads)
 
 
-def _boxes(means, scales, rotations, cube):
-    """Tight boxes, or cubes of radius ceil(3 * largest scale / voxel) around the centre voxel."""
-    gmin, vsize = torch.tensor(GRID_MIN, dtype=F64), torch.tensor(VOXEL, dtype=F64)
-    if not cube:
-        rot = quaternion_to_rotation(rotations)
-        cov_diag = (rot.square() * scales.square().unsqueeze(-2)).sum(-1)
-        return tight_footprint(means, cov_diag, gmin, vsize, SHAPE, 3.0)
-    radius = torch.ceil(3.0 * scales.max(-1, keepdim=True).values / vsize)
-    centre = torch.floor((means - gmin) / vsize)
-    limit = torch.tensor(SHAPE, dtype=F64)
-    first = torch.minimum((centre - radius).clamp(min=0), limit)
-    last = torch.maximum(torch.minimum(centre + radius, limit - 1), first - 1)
-    return first.long(), (last - first + 1).long()
-
-
 def _splat_with_boxes(cube, box_scan, backend):
+    """A splat over tight boxes, or over GaussianFormer-2's cubes, through splat_with_footprints."""
+
     def fn(means, scales, rotations, opacities, features):
-        rot = quaternion_to_rotation(rotations)
-        precision = (rot / scales.square().unsqueeze(-2)) @ rot.transpose(-1, -2)
+        gmin, vsize = torch.tensor(GRID_MIN, dtype=F64), torch.tensor(VOXEL, dtype=F64)
+        precision, cov_diag = gaussian_precision(scales, rotations)
         with torch.no_grad():
-            lo, size = _boxes(means, scales, rotations, cube)
+            if cube:
+                lo, size = cube_footprint(means, scales, gmin, vsize, SHAPE, 3.0)
+            else:
+                lo, size = tight_footprint(means, cov_diag, gmin, vsize, SHAPE, 3.0)
         return splat_with_footprints(
-            means, precision, opacities / scales.prod(-1), features, lo, size,
-            torch.tensor(GRID_MIN, dtype=F64), torch.tensor(VOXEL, dtype=F64), SHAPE, 3.0,
+            means, precision, opacities / scales.prod(-1), features, lo, size, gmin, vsize, SHAPE, 3.0,
             box_scan=box_scan, backend=backend,
         )  # fmt: skip
 

@@ -29,10 +29,9 @@ def test_cube_boxes_contain_the_tight_boxes_and_the_variants_agree():
     bench = _module()
     means, scales, rotations = (t.detach() for t in bench.make_scene(64, 8, 1, 'cpu')[:3])
     gmin, vsize = torch.tensor(bench.GRID_MIN), torch.full((3,), bench.VOXEL)
-    rot = bench.quaternion_to_rotation(rotations)
-    cov_diag = (rot.square() * scales.square().unsqueeze(-2)).sum(-1)
+    cov_diag = bench.gaussian_precision(scales, rotations)[1]
     lo_t, size_t = bench.tight_footprint(means, cov_diag, gmin, vsize, bench.GRID_SHAPE, bench.CUTOFF)
-    lo_c, size_c = bench.cube_boxes(means, scales, gmin, vsize, bench.GRID_SHAPE, bench.CUTOFF)
+    lo_c, size_c = bench.cube_footprint(means, scales, gmin, vsize, bench.GRID_SHAPE, bench.CUTOFF)
     nonempty = size_t.prod(-1) > 0
     assert nonempty.sum() > 40
     assert (lo_c[nonempty] <= lo_t[nonempty]).all()

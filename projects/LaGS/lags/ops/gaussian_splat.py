@@ -79,7 +79,7 @@ class SplatPlan:
     size: Tensor  # (M, 3) int64
     counts: Tensor  # (M,) int64, voxels in each box
     batch: Tensor  # (M,) int64
-    chunks: list[tuple[int, int]]
+    chunks: list[tuple[int, int]]  # empty when ``kernel`` runs the plan
     batch_size: int
     grid_shape: tuple[int, int, int]
     grid_min: Tensor  # (3,) compute dtype
@@ -133,17 +133,7 @@ def build_plan(
     order = keep[torch.argsort(serialize(cell, depth=depth, order='z'))]
     order = order[torch.argsort(order // max(num, 1), stable=True)]
     counts_o = counts[order]
-    budget = max(1, CHUNK_ELEMENTS // max(channels, MIN_CHANNELS_PER_PAIR))
-    ends = torch.cumsum(counts_o, 0).cpu()
-    chunks = []
-    start = 0
-    while start < order.numel():
-        # Greedy: as many Gaussians as fit the budget; a Gaussian larger than it gets its own chunk.
-        before = int(ends[start - 1]) if start > 0 else 0
-        stop = int(torch.searchsorted(ends, torch.tensor(before + budget), right=True))
-        stop = max(stop, start + 1)
-        chunks.append((start, stop))
-        start = stop
+    chunks = [] if kernel is not None else _chunks(counts_o, channels)  # the fused kernel needs none
     return SplatPlan(
         order=order,
         lo=lo.reshape(-1, 3)[order],
@@ -159,6 +149,22 @@ def build_plan(
         box_scan=box_scan,
         kernel=kernel,
     )
+
+
+def _chunks(counts: Tensor, channels: int) -> list[tuple[int, int]]:
+    """(start, stop) slices of Gaussians with ``counts`` candidate voxels each, within the chunk budget."""
+    budget = max(1, CHUNK_ELEMENTS // max(channels, MIN_CHANNELS_PER_PAIR))
+    ends = torch.cumsum(counts, 0).cpu()
+    chunks = []
+    start = 0
+    while start < counts.numel():
+        # Greedy: as many Gaussians as fit the budget; a Gaussian larger than it gets its own chunk.
+        before = int(ends[start - 1]) if start > 0 else 0
+        stop = int(torch.searchsorted(ends, torch.tensor(before + budget), right=True))
+        stop = max(stop, start + 1)
+        chunks.append((start, stop))
+        start = stop
+    return chunks
 
 
 def _row_split(counts: Tensor) -> tuple[Tensor, Tensor]:
@@ -339,13 +345,12 @@ class _GaussianSplatFunction(torch.autograd.Function):
         # <dL/dfeat, F> with F = numer / denom = feat / occ (occ > 0 wherever denom > 0).
         safe_occ = torch.where(occ_flat > 0, occ_flat, torch.ones_like(occ_flat))
         grad_dot_avg = torch.einsum('vc,vc->v', grad_feat, feat) / safe_occ
+        # A = occ / denom; dL/dnumer = A * dL/dfeat, dL/ddenom = -A * <dL/dfeat, F>.
+        ratio = torch.where(denom > 0, occ_flat / torch.where(denom > 0, denom, torch.ones_like(denom)), 0.0)
         voxel_terms = _VoxelGradients(
             grad_feat=grad_feat,
-            # A = occ / denom; dL/dnumer = A * dL/dfeat, dL/ddenom = -A * <dL/dfeat, F>.
-            ratio=torch.where(
-                denom > 0, occ_flat / torch.where(denom > 0, denom, torch.ones_like(denom)), 0.0
-            ),
-            grad_dot_avg=grad_dot_avg,
+            ratio=ratio,
+            grad_denom=-ratio * grad_dot_avg,
             grad_occ_total=grad_occ + grad_dot_avg,  # dL/docc through both outputs
             log_free=log_free,
             zero_factors=zero_factors,
@@ -366,7 +371,7 @@ class _VoxelGradients:
 
     grad_feat: Tensor  # (V, C) dL/dfeat, voxel-major
     ratio: Tensor  # (V,) occ / denom (0 where denom = 0)
-    grad_dot_avg: Tensor  # (V,) <dL/dfeat, numer / denom>
+    grad_denom: Tensor  # (V,) dL/ddenom = -ratio * <dL/dfeat, numer / denom>
     grad_occ_total: Tensor  # (V,) dL/docc through both outputs
     log_free: Tensor  # (V,) sum of log(1 - g) over the factors g < 1
     zero_factors: Tensor  # (V,) number of factors g == 1
@@ -377,7 +382,7 @@ def _backward_kernel(means, precision, weight_scale, features, plan: SplatPlan, 
     """dL/d(means, precision, weight_scale, features) with the fused CPU kernel."""
     grad_features, grad_scale, sums = plan.kernel.backward(
         means, precision, weight_scale, features, *_kernel_plan_args(plan),
-        t.grad_feat.contiguous(), t.ratio, -t.ratio * t.grad_dot_avg, t.grad_occ_total,
+        t.grad_feat.contiguous(), t.ratio, t.grad_denom, t.grad_occ_total,
         t.zero_factors, t.free_all,
     )  # fmt: skip
     grad_means = -2.0 * torch.einsum('gab,gb->ga', precision, sums[:, :3])
@@ -389,13 +394,8 @@ def _backward_torch(means, precision, weight_scale, features, plan: SplatPlan, t
     need_means, need_prec, need_scale, need_feat = needs
     total_voxels = plan.batch_size * plan.num_voxels
     grad_numer = t.grad_feat * t.ratio.unsqueeze(1)
-    grad_denom = -t.ratio * t.grad_dot_avg
-    grad_occ_total, log_free, zero_factors, free_all = (
-        t.grad_occ_total,
-        t.log_free,
-        t.zero_factors,
-        t.free_all,
-    )
+    grad_denom, grad_occ_total, free_all = t.grad_denom, t.grad_occ_total, t.free_all
+    log_free, zero_factors = t.log_free, t.zero_factors
     grad_means = torch.zeros_like(means) if need_means else None
     grad_prec = torch.zeros_like(precision) if need_prec else None
     grad_scale = torch.zeros_like(weight_scale) if need_scale else None
@@ -463,6 +463,19 @@ def quaternion_to_rotation(quaternions: Tensor) -> Tensor:
     return torch.stack(rows, -1).unflatten(-1, (3, 3))
 
 
+def gaussian_precision(scales: Tensor, rotations: Tensor) -> tuple[Tensor, Tensor]:
+    """``Sigma^-1 = R diag(s)^-2 R^T`` (..., 3, 3) in m^-2, and ``Sigma_aa`` (..., 3) in m^2 (detached).
+
+    Args:
+        scales: (..., 3) standard deviations in metres. rotations: (..., 4) quaternions (w, x, y, z).
+    """
+    rot = quaternion_to_rotation(rotations)
+    precision = (rot / scales.square().unsqueeze(-2)) @ rot.transpose(-1, -2)
+    with torch.no_grad():  # only footprints use it
+        covariance_diag = (rot.square() * scales.square().unsqueeze(-2)).sum(-1)
+    return precision, covariance_diag
+
+
 def tight_footprint(
     means: Tensor,
     covariance_diag: Tensor,
@@ -485,11 +498,34 @@ def tight_footprint(
     return _box_from_interval(means - half, means + half, grid_min, voxel_size, grid_shape)
 
 
+def cube_footprint(
+    means: Tensor,
+    scales: Tensor,
+    grid_min: Tensor,
+    voxel_size: Tensor,
+    grid_shape: Sequence[int],
+    cutoff: float,
+) -> tuple[Tensor, Tensor]:
+    """The looser bound GaussianFormer-2's op uses, for comparison (tools/benchmark_splat.py).
+
+    A cube of radius ``ceil(cutoff * largest scale / voxel)`` voxels around the centre voxel, clipped
+    to the grid. Args as :func:`tight_footprint`, with ``scales`` (..., 3) in metres; same returns.
+    """
+    radius = torch.ceil(cutoff * scales.max(-1, keepdim=True).values / voxel_size)
+    centre = torch.floor((means - grid_min) / voxel_size)
+    return _clip_box(centre - radius, centre + radius, grid_shape)
+
+
 def _box_from_interval(lower, upper, grid_min, voxel_size, grid_shape):
     """Voxel-index box of the centres inside [lower, upper] (metres), clipped to the grid."""
-    limit = torch.tensor(grid_shape, dtype=lower.dtype, device=lower.device)
     first = torch.ceil((lower - grid_min) / voxel_size - 0.5 - FOOTPRINT_PAD_VOXELS)
     last = torch.floor((upper - grid_min) / voxel_size - 0.5 + FOOTPRINT_PAD_VOXELS)
+    return _clip_box(first, last, grid_shape)
+
+
+def _clip_box(first: Tensor, last: Tensor, grid_shape: Sequence[int]) -> tuple[Tensor, Tensor]:
+    """Float voxel indices [first, last] per axis -> int64 (lo, size) inside the grid (size 0: none)."""
+    limit = torch.tensor(grid_shape, dtype=first.dtype, device=first.device)
     first = torch.minimum(first.clamp(min=0), limit)
     last = torch.maximum(torch.minimum(last, limit - 1), first - 1)
     return first.long(), (last - first + 1).long()
@@ -592,12 +628,9 @@ def gaussian_splat(
         raise ValueError(f'gaussian_splat: voxel_size must be > 0, got {voxel_size!r}')
     with torch.autocast(device_type=device.type, enabled=False):
         means, scales, rotations, opacities, features = (t.to(dtype) for t in inputs)
-        rot = quaternion_to_rotation(rotations)  # (B, G, 3, 3)
-        # Sigma^-1 = R diag(s)^-2 R^T, and det(Sigma)^(1/2) = s_x s_y s_z.
-        precision = (rot / scales.square().unsqueeze(-2)) @ rot.transpose(-1, -2)
-        weight_scale = opacities / scales.prod(-1)
+        precision, cov_diag = gaussian_precision(scales, rotations)
+        weight_scale = opacities / scales.prod(-1)  # det(Sigma)^(1/2) = s_x s_y s_z
         with torch.no_grad():
-            cov_diag = (rot.square() * scales.square().unsqueeze(-2)).sum(-1)  # Sigma_aa
             lo, size = tight_footprint(means, cov_diag, grid_min_t, voxel_size_t, grid_shape, float(cutoff))
         return splat_with_footprints(
             means, precision, weight_scale, features, lo, size, grid_min_t, voxel_size_t, grid_shape, cutoff,
