@@ -44,7 +44,6 @@ import torch
 
 REPO_ROOT = osp.dirname(osp.dirname(osp.abspath(__file__)))
 DEMO_DIR = osp.join(osp.dirname(REPO_ROOT), 'shared', 'data', 'nuscenes-demo')
-CAMERAS = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_FRONT_LEFT', 'CAM_BACK', 'CAM_BACK_LEFT', 'CAM_BACK_RIGHT')
 VARIANTS = ('baseline', 'lags (plan + pool)', 'lags (pool, cached plan)')
 
 
@@ -52,9 +51,11 @@ def _calibration(num_cams: int) -> tuple[torch.Tensor, torch.Tensor, str]:
     """cam2img (N, 3, 3) and lidar2cam (N, 4, 4) float64, and where they came from."""
     pkl = osp.join(DEMO_DIR, 'n015-2018-07-24-11-22-45+0800.pkl')
     if num_cams == 6 and osp.exists(pkl):
+        from lags.datasets.transforms import NUSCENES_CAMERA_NAMES  # workers only (imports mmdet3d)
+
         with open(pkl, 'rb') as f:
             info = pickle.load(f)['data_list'][0]
-        cams = [info['images'][c] for c in CAMERAS]
+        cams = [info['images'][c] for c in NUSCENES_CAMERA_NAMES]
         cam2img = torch.tensor([c['cam2img'] for c in cams], dtype=torch.float64)[:, :3, :3]
         lidar2cam = torch.tensor([c['lidar2cam'] for c in cams], dtype=torch.float64)
         return cam2img, lidar2cam, 'nuScenes demo keyframe'

@@ -11,14 +11,8 @@ import pickle
 
 import numpy as np
 
-CAMERAS = (
-    'CAM_FRONT',
-    'CAM_FRONT_RIGHT',
-    'CAM_FRONT_LEFT',
-    'CAM_BACK',
-    'CAM_BACK_LEFT',
-    'CAM_BACK_RIGHT',
-)
+from lags.datasets.transforms import NUSCENES_CAMERA_NAMES
+
 DEMO_INFO = 'n015-2018-07-24-11-22-45+0800.pkl'
 ORIG_HW = (900, 1600)
 IMAGENET_MEAN = np.array([123.675, 116.28, 103.53])
@@ -29,7 +23,7 @@ def load_demo(demo_dir: str) -> dict:
     """Calibration of the six cameras, float64: cam2img (6, 3, 3), lidar2cam / cam2ego (6, 4, 4)."""
     with open(osp.join(demo_dir, DEMO_INFO), 'rb') as f:
         info = pickle.load(f)['data_list'][0]
-    cams = [info['images'][name] for name in CAMERAS]
+    cams = [info['images'][name] for name in NUSCENES_CAMERA_NAMES]
     return dict(
         cam2img=np.array([c['cam2img'] for c in cams], dtype=np.float64)[:, :3, :3],
         lidar2cam=np.array([c['lidar2cam'] for c in cams], dtype=np.float64),

@@ -31,16 +31,8 @@ from ..occ3d_classes import (
     OCC3D_NUSCENES_THING_CLASSES,
     class_metainfo,
 )
+from ..transforms.loading_images import NUSCENES_CAMERA_NAMES
 from .box_assignment import assign_instance_ids
-
-CAMERAS: tuple[str, ...] = (
-    'CAM_FRONT',
-    'CAM_FRONT_RIGHT',
-    'CAM_FRONT_LEFT',
-    'CAM_BACK',
-    'CAM_BACK_LEFT',
-    'CAM_BACK_RIGHT',
-)
 
 #: devkit split names per release version
 OFFICIAL_SPLITS = {
@@ -138,7 +130,7 @@ def create_nuscenes_panoptic_infos(
     os.makedirs(out_dir, exist_ok=True)
     total = sum(scene_by_name[n]['nbr_samples'] for names in splits.values() for n in names)
     bar = ProgressBar(total) if show_progress and total else None
-    cams = [c for c in CAMERAS if any(s['channel'] == c for s in nusc.sensor)] or [
+    cams = [c for c in NUSCENES_CAMERA_NAMES if any(s['channel'] == c for s in nusc.sensor)] or [
         s['channel'] for s in nusc.sensor if s['modality'] == 'camera'
     ]
     rel = lambda p: osp.relpath(osp.join(root_path, p), out_dir)  # noqa: E731
