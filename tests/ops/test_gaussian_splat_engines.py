@@ -150,3 +150,24 @@ def test_auto_uses_the_fused_kernel_on_cpu(monkeypatch):
     gaussian_splat(*random_gaussians(1, 3, 2, seed=26), GRID_MIN, VOXEL, SHAPE)
     gaussian_splat(*random_gaussians(1, 3, 2, seed=26), GRID_MIN, VOXEL, SHAPE, backend='torch')
     assert seen[0] is load_splat_kernel() and seen[1] is None
+
+
+def test_extension_name_follows_the_source_and_its_location(monkeypatch, tmp_path):
+    """Another clone (same source elsewhere) or an edited source gets its own cached build."""
+    name_of = kernels_module._extension_name_and_flags
+    here = name_of()[0]
+    copy = tmp_path / 'gaussian_splat_cpu.cpp'
+    with open(kernels_module._SOURCE, 'rb') as f:
+        source = f.read()
+    copy.write_bytes(source)
+    monkeypatch.setattr(kernels_module, '_SOURCE', str(copy))
+    try:
+        name_of.cache_clear()
+        elsewhere = name_of()[0]
+        copy.write_bytes(source + b'\n// edited\n')
+        name_of.cache_clear()
+        edited = name_of()[0]
+    finally:
+        name_of.cache_clear()  # recomputed from the real source once the patch is undone
+    assert len({here, elsewhere, edited}) == 3
+    assert all(n.startswith('lags_gaussian_splat_cpu_') for n in (here, elsewhere, edited))

@@ -2,8 +2,8 @@
 
 Why a JIT build: the kernels are small, CPU-only and must follow the installed torch's ABI; building
 them with ``torch.utils.cpp_extension.load`` at first use (cached under ``TORCH_EXTENSIONS_DIR``,
-default ``~/.cache/torch_extensions``, keyed by the source and the CPU's instruction set) keeps
-``pip install`` free of a compile step, and ``make env`` builds them once up front. Where no
+default ``~/.cache/torch_extensions``, keyed by the source, its location and the CPU's instruction
+set) keeps ``pip install`` free of a compile step, and ``make env`` builds them once up front. Where no
 compiler is available the ops fall back to their pure-PyTorch paths (``LAGS_SPLAT_BACKEND``
 selects: ``auto`` (default), ``cpp`` (build must succeed) or ``torch``).
 """
@@ -56,11 +56,16 @@ def _arch_flags() -> tuple[list[str], str]:
 
 @functools.cache
 def _extension_name_and_flags() -> tuple[str, tuple[str, ...]]:
-    """Cached extension name (CPU tag + source digest) and compiler flags."""
+    """Cached extension name (CPU tag + digest of the source and its location) and compiler flags.
+
+    The location is part of the name because the build files name the source by path: two clones
+    sharing one cache would otherwise rebuild the kernel each time the other one had loaded it.
+    """
     arch, tag = _arch_flags()
+    digest = hashlib.sha1(_SOURCE.encode())
     with open(_SOURCE, 'rb') as f:
-        source_digest = hashlib.sha1(f.read()).hexdigest()[:10]
-    return f'lags_gaussian_splat_cpu_{tag}_{source_digest}', tuple(arch)
+        digest.update(f.read())
+    return f'lags_gaussian_splat_cpu_{tag}_{digest.hexdigest()[:10]}', tuple(arch)
 
 
 def _put_ninja_on_path() -> None:
