@@ -43,6 +43,8 @@ def ring_cameras(num_cams: int, height: int, width: int) -> dict[str, np.ndarray
         lidar2cam=lidar2cam,
         img_aug_mat=np.tile(np.eye(4), (num_cams, 1, 1)),
         lidar2img=cam2img @ lidar2cam,
+        lidar2ego=np.eye(4),
+        ego2global=np.eye(4),
     )
 
 
@@ -97,6 +99,7 @@ def main() -> None:
     from mmengine.structures import InstanceData
 
     import lags  # noqa: F401  (registration)
+    from lags.datasets.transforms import LaGSGridFrame
 
     cfg = Config.fromfile(args.config)
     if args.cfg_options:
@@ -106,8 +109,9 @@ def main() -> None:
     model = MODELS.build(cfg.model).to(device)
     model.train(args.backward)
     height, width = args.image_size or cfg.get('image_size', (320, 800))
-    grid = tuple(model.view_transformer.grid_shape)
-    geometry = ring_cameras(args.num_cams, height, width)
+    grid = model.grid.shape
+    # The grid-frame matrices the model reads, written as the pipeline writes them.
+    geometry = LaGSGridFrame(model.grid.frame).transform(ring_cameras(args.num_cams, height, width))
 
     def make_batch() -> dict:
         samples = []

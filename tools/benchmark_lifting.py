@@ -94,10 +94,10 @@ def baseline_lift(depth, context, cam2img, lidar2cam, img_aug_matrix, depth_cent
     """The straightforward way: loop over cameras, outer product per camera, scatter-add."""
     bsz, ncam, nbin, h, w = depth.shape
     chans = context.shape[2]
-    nx, ny, nz = vt.grid_shape
-    gmin = torch.tensor(vt.grid_min, dtype=torch.float64, device=depth.device)
-    vsize = torch.tensor(vt.voxel_size, dtype=torch.float64, device=depth.device)
-    shape = torch.tensor(vt.grid_shape, device=depth.device)
+    nx, ny, nz = vt.grid.shape
+    gmin = torch.tensor(vt.grid.min, dtype=torch.float64, device=depth.device)
+    vsize = torch.tensor(vt.grid.voxel_size, dtype=torch.float64, device=depth.device)
+    shape = torch.tensor(vt.grid.shape, device=depth.device)
     out = context.new_zeros(bsz, nx * ny * nz, chans)
     ds = vt.downsample
     dev = depth.device
@@ -142,7 +142,11 @@ class Bench:
         self.device = torch.device(args.device)
         self.inp = _inputs(args, self.device)
         head = dict(type='LaGSDepthHead', mid_channels=8, context_channels=args.channels, num_blocks=0)
-        self.vt = LSSViewTransformer(in_channels=8, depth_head=head, with_loss=False, num_bins=args.bins)
+        # The paper's Occ3D-nuScenes grid (200 x 200 x 16 voxels of 0.4 m).
+        grid = dict(range=(-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), voxel_size=(0.4, 0.4, 0.4))
+        self.vt = LSSViewTransformer(
+            grid=grid, in_channels=8, depth_head=head, with_loss=False, num_bins=args.bins
+        )
         self.vt.to(self.device)
         self.geo = {k: self.inp[k] for k in ('cam2img', 'lidar2cam', 'img_aug_matrix')}
         self.feat = args.feat

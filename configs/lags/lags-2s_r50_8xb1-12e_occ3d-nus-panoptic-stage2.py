@@ -6,10 +6,7 @@ _base_ = [
 ]
 
 load_from = 'work_dirs/lags-2s_r50_8xb1-12e_occ3d-nus-panoptic-stage1/epoch_12.pth'
-model = dict(
-    data_preprocessor=dict(type='LaGSClipDataPreprocessor'),
-    tracker={{_base_.lags_tracker}},
-    refiner={{_base_.lags_refiner}},
-    refiner_loss={{_base_.lags_refiner_loss}},
-)
-train_dataloader = dict(dataset=dict(num_frames=3, pipeline={{_base_.test_pipeline}}))
+# Stage 2 starts from the stage-1 checkpoint: only the refiner is new (it starts fresh).
+load_from_partial = dict(allow_missing=('refiner.',))
+model = {{_base_.lags_stage2_model}}
+train_dataloader = dict(dataset={{_base_.clip_train_dataset}})

@@ -8,7 +8,7 @@ _base_ = [
 ]
 
 # Occ3D-nuScenes labels live in the ego frame (tools/create_data.py nuscenes --occ-frame ego).
-model = dict(grid_frame='ego')
+model = dict(grid=dict(frame={{_base_.grid_frame}}))
 
 val_evaluator = dict(type='Occ4DPanopticMetric', regions=('visible',))
 test_evaluator = dict(type='Occ4DPanopticMetric', regions=('visible', 'occupied'))

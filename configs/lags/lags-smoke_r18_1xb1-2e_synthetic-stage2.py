@@ -6,14 +6,16 @@ _base_ = [
 ]
 
 load_from = 'work_dirs/demo/stage1/epoch_36.pth'
+# Stage 2 starts from the stage-1 checkpoint: only the refiner is new (it starts fresh).
+load_from_partial = dict(allow_missing=('refiner.',))
 model = dict(
     data_preprocessor=dict(type='LaGSClipDataPreprocessor'),
     tracker={{_base_.lags_tracker}},
-    # grid range, width and classes come from the decoder
+    # grid, width and classes come from the model
     refiner=dict(type='PFTrackRefiner', num_heads=4, ffn_dims=128, pos_num_feats=32),
     refiner_loss={{_base_.lags_refiner_loss}},
 )
-train_dataloader = dict(dataset=dict(num_frames=3, pipeline={{_base_.test_pipeline}}))
+train_dataloader = dict(dataset={{_base_.clip_train_dataset}})
 max_epochs = 2
 lr = 5e-4
 optim_wrapper = dict(optimizer=dict(lr=lr))

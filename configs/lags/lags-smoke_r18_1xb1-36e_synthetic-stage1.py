@@ -14,6 +14,7 @@ embed_dims = 64
 depth_min, depth_max, num_bins = 0.5, 24.5, 24
 
 model = dict(
+    grid=dict(range=grid_range, voxel_size=voxel_size, frame={{_base_.grid_frame}}),
     img_backbone=dict(
         _delete_=True,
         type='mmdet.ResNet',
@@ -34,14 +35,11 @@ model = dict(
         num_bins=num_bins,
         depth_min=depth_min,
         depth_max=depth_max,
-        grid_min=grid_range[:3],
-        grid_max=grid_range[3:],
-        voxel_size=voxel_size,
     ),
     voxel_backbone=dict(in_channels=32, num_blocks=(1, 1, 1), channels=(16, 32, 48)),
     encoder=dict(
-        streams=[
-            dict(
+        streams=dict(
+            fine=dict(
                 level=0,
                 in_channels=16,
                 num_points=1024,
@@ -54,20 +52,18 @@ model = dict(
                     sca_cfg=dict(num_heads=4, num_points=4),
                 ),
             ),
-            dict(
+            coarse=dict(
                 level=2,
                 in_channels=48,
                 num_points=64,
                 scale_range=(0.6, 2.0),
                 layer=dict(type='LaGSCoarseStreamLayer', num_heads=4, ffn_channels=128, num_cams=6),
             ),
-        ],
+        ),
         num_layers=2,
         embed_dims=embed_dims,
         smsa=dict(num_heads=4, window=128),
         merge=dict(pyramid_channels=(16, 32, 48), decoder_channels=(embed_dims, 32, 48)),
-        occ_range=grid_range,
-        voxel_size=voxel_size,
     ),
     decoder=dict(
         num_instance_queries=60,
@@ -79,7 +75,6 @@ model = dict(
         deform_heads=4,
         deform_points=4,
         pos_num_feats=32,
-        occ_range=grid_range,
         criterion=dict(num_match_points=4096),
     ),
 )

@@ -1,6 +1,6 @@
 # Occ3D-nuScenes 4D panoptic occupancy (infos from `tools/create_data.py nuscenes`).
 # Stage 1 trains on single frames with image augmentation; stage 2 overrides
-# `train_dataloader.dataset.num_frames=3` and drops the augmentation (ARCHITECTURE.md).
+# `train_dataloader.dataset.num_frames=3` and drops the augmentation (`clip_train_dataset`).
 dataset_type = 'Occ3DPanopticNuScenesDataset'
 data_root = 'data/nuscenes/'
 occ_range = [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4]
@@ -18,38 +18,51 @@ image_size = (320, 800)  # network input (H, W), the paper's nuScenes resolution
 depth_range = (1.0, 45.0)
 backend_args = None
 
+# Occ3D-nuScenes labels live in the ego frame (tools/create_data.py nuscenes --occ-frame ego); the
+# model's `grid.frame` must match (the nuScenes stage-1 configs set it).
+grid_frame = 'ego'
+
+# Pipeline steps, named so that other datasets (Occ3D-Waymo) reuse the ones they share.
+load_points = dict(
+    type='LoadPointsFromFile', coord_type='LIDAR', load_dim=5, use_dim=5, backend_args=backend_args
+)
+load_images = dict(type='LaGSLoadMultiViewImages', camera_names=camera_names, backend_args=backend_args)
+train_image_aug = dict(
+    type='LaGSImageAug',
+    final_size=image_size,
+    resize_range=(0.47, 0.625),
+    flip_prob=0.5,
+    rotate_range=(-5.4, 5.4),
+)
+test_image_aug = dict(type='LaGSImageAug', final_size=image_size, test_mode=True)
+depth_targets = dict(type='LaGSPointsToDepth', depth_range=depth_range)
+load_occ_gt = dict(
+    type='LaGSLoadOccPanopticGT', grid_shape=grid_shape, num_classes=num_classes, backend_args=backend_args
+)
+to_grid_frame = dict(type='LaGSGridFrame', frame=grid_frame)
+pack_inputs = dict(type='LaGSPackOccInputs')
+
 train_pipeline = [
-    dict(type='LoadPointsFromFile', coord_type='LIDAR', load_dim=5, use_dim=5, backend_args=backend_args),
-    dict(type='LaGSLoadMultiViewImages', camera_names=camera_names, backend_args=backend_args),
-    dict(
-        type='LaGSImageAug',
-        final_size=image_size,
-        resize_range=(0.47, 0.625),
-        flip_prob=0.5,
-        rotate_range=(-5.4, 5.4),
-    ),
-    dict(type='LaGSPointsToDepth', depth_range=depth_range),
-    dict(
-        type='LaGSLoadOccPanopticGT',
-        grid_shape=grid_shape,
-        num_classes=num_classes,
-        backend_args=backend_args,
-    ),
-    dict(type='LaGSPackOccInputs'),
+    load_points,
+    load_images,
+    train_image_aug,
+    depth_targets,
+    load_occ_gt,
+    to_grid_frame,
+    pack_inputs,
 ]
 test_pipeline = [
-    dict(type='LoadPointsFromFile', coord_type='LIDAR', load_dim=5, use_dim=5, backend_args=backend_args),
-    dict(type='LaGSLoadMultiViewImages', camera_names=camera_names, backend_args=backend_args),
-    dict(type='LaGSImageAug', final_size=image_size, test_mode=True),
-    dict(type='LaGSPointsToDepth', depth_range=depth_range),
-    dict(
-        type='LaGSLoadOccPanopticGT',
-        grid_shape=grid_shape,
-        num_classes=num_classes,
-        backend_args=backend_args,
-    ),
-    dict(type='LaGSPackOccInputs'),
+    load_points,
+    load_images,
+    test_image_aug,
+    depth_targets,
+    load_occ_gt,
+    to_grid_frame,
+    pack_inputs,
 ]
+# Stage 2 trains on 3-frame clips without augmentation:
+# `train_dataloader = dict(dataset=clip_train_dataset)`.
+clip_train_dataset = dict(num_frames=3, pipeline=test_pipeline)
 
 train_dataloader = dict(
     batch_size=1,

@@ -10,49 +10,53 @@ grid_shape = (200, 200, 16)
 depth_range = (1.0, 45.0)
 backend_args = None
 
+# Occ3D-Waymo labels live in the LiDAR (= vehicle) frame.
+grid_frame = 'lidar'
+
+# The steps that differ from nuScenes; the others are nuScenes' own.
 # Waymo points carry 6 values (x, y, z, intensity, elongation, timestamp).
+load_points = dict(
+    type='LoadPointsFromFile', coord_type='LIDAR', load_dim=6, use_dim=5, backend_args=backend_args
+)
+load_images = dict(
+    type='LaGSLoadMultiViewImages',
+    camera_names=camera_names,
+    backend_args=backend_args,
+    pad_to_common_size=True,  # side cameras are 1920 x 886, front ones 1920 x 1280
+)
+train_image_aug = dict(
+    type='LaGSImageAug',
+    final_size=image_size,
+    resize_range=(0.35, 0.45),
+    flip_prob=0.5,
+    rotate_range=(-5.4, 5.4),
+)
+test_image_aug = dict(type='LaGSImageAug', final_size=image_size, test_mode=True)
+load_occ_gt = dict(
+    type='LaGSLoadOccPanopticGT', grid_shape=grid_shape, num_classes=num_classes, backend_args=backend_args
+)
+to_grid_frame = dict(type='LaGSGridFrame', frame=grid_frame)
+_shared_depth = {{_base_.depth_targets}}
+_shared_pack = {{_base_.pack_inputs}}
 train_pipeline = [
-    dict(type='LoadPointsFromFile', coord_type='LIDAR', load_dim=6, use_dim=5, backend_args=backend_args),
-    dict(
-        type='LaGSLoadMultiViewImages',
-        camera_names=camera_names,
-        backend_args=backend_args,
-        pad_to_common_size=True,  # side cameras are 1920 x 886, front ones 1920 x 1280
-    ),
-    dict(
-        type='LaGSImageAug',
-        final_size=image_size,
-        resize_range=(0.35, 0.45),
-        flip_prob=0.5,
-        rotate_range=(-5.4, 5.4),
-    ),
-    dict(type='LaGSPointsToDepth', depth_range=depth_range),
-    dict(
-        type='LaGSLoadOccPanopticGT',
-        grid_shape=grid_shape,
-        num_classes=num_classes,
-        backend_args=backend_args,
-    ),
-    dict(type='LaGSPackOccInputs'),
+    load_points,
+    load_images,
+    train_image_aug,
+    _shared_depth,
+    load_occ_gt,
+    to_grid_frame,
+    _shared_pack,
 ]
 test_pipeline = [
-    dict(type='LoadPointsFromFile', coord_type='LIDAR', load_dim=6, use_dim=5, backend_args=backend_args),
-    dict(
-        type='LaGSLoadMultiViewImages',
-        camera_names=camera_names,
-        backend_args=backend_args,
-        pad_to_common_size=True,  # side cameras are 1920 x 886, front ones 1920 x 1280
-    ),
-    dict(type='LaGSImageAug', final_size=image_size, test_mode=True),
-    dict(type='LaGSPointsToDepth', depth_range=depth_range),
-    dict(
-        type='LaGSLoadOccPanopticGT',
-        grid_shape=grid_shape,
-        num_classes=num_classes,
-        backend_args=backend_args,
-    ),
-    dict(type='LaGSPackOccInputs'),
+    load_points,
+    load_images,
+    test_image_aug,
+    _shared_depth,
+    load_occ_gt,
+    to_grid_frame,
+    _shared_pack,
 ]
+clip_train_dataset = dict(num_frames=3, pipeline=test_pipeline)
 train_dataloader = dict(
     dataset=dict(
         type=dataset_type, data_root=data_root, ann_file='waymo_infos_train.pkl', camera_names=camera_names,
@@ -72,10 +76,10 @@ test_dataloader = val_dataloader
 waymo_free_label = 15
 waymo_thing_classes = (1, 2, 4)  # vehicle, pedestrian, cyclist
 waymo_model = dict(
+    grid=dict(frame=grid_frame),
     encoder=dict(
         num_classes=num_classes,
         free_class=waymo_free_label,
-        loss_semantic=dict(num_classes=num_classes, free_class=waymo_free_label),
     ),
     decoder=dict(
         thing_classes=waymo_thing_classes,

@@ -19,27 +19,33 @@ camera_names = [
     'CAM_BACK_RIGHT',
 ]
 
+# The synthetic world's labels live in the LiDAR frame.
+grid_frame = 'lidar'
+load_points = dict(type='LoadPointsFromFile', coord_type='LIDAR', load_dim=5, use_dim=5)
+load_images = dict(type='LaGSLoadMultiViewImages', camera_names=camera_names)
+train_image_aug = dict(
+    type='LaGSImageAug',
+    final_size=image_size,
+    resize_range=(0.95, 1.1),
+    flip_prob=0.5,
+    rotate_range=(-5.4, 5.4),
+)
+depth_targets = dict(type='LaGSPointsToDepth', depth_range=depth_range)
+load_occ_gt = dict(type='LaGSLoadOccPanopticGT', grid_shape=grid_shape)
+to_grid_frame = dict(type='LaGSGridFrame', frame=grid_frame)
+_shared_pack = {{_base_.pack_inputs}}
 train_pipeline = [
-    dict(type='LoadPointsFromFile', coord_type='LIDAR', load_dim=5, use_dim=5),
-    dict(type='LaGSLoadMultiViewImages', camera_names=camera_names),
-    dict(
-        type='LaGSImageAug',
-        final_size=image_size,
-        resize_range=(0.95, 1.1),
-        flip_prob=0.5,
-        rotate_range=(-5.4, 5.4),
-    ),
-    dict(type='LaGSPointsToDepth', depth_range=depth_range),
-    dict(type='LaGSLoadOccPanopticGT', grid_shape=grid_shape),
-    dict(type='LaGSPackOccInputs'),
+    load_points,
+    load_images,
+    train_image_aug,
+    depth_targets,
+    load_occ_gt,
+    to_grid_frame,
+    _shared_pack,
 ]
-test_pipeline = [
-    dict(type='LoadPointsFromFile', coord_type='LIDAR', load_dim=5, use_dim=5),
-    dict(type='LaGSLoadMultiViewImages', camera_names=camera_names),
-    dict(type='LaGSPointsToDepth', depth_range=depth_range),
-    dict(type='LaGSLoadOccPanopticGT', grid_shape=grid_shape),
-    dict(type='LaGSPackOccInputs'),
-]
+# The rendered images already have the network's size: no test-time resize.
+test_pipeline = [load_points, load_images, depth_targets, load_occ_gt, to_grid_frame, _shared_pack]
+clip_train_dataset = dict(num_frames=3, pipeline=test_pipeline)
 train_dataloader = dict(
     num_workers=0,
     persistent_workers=False,

@@ -9,7 +9,7 @@ lags_tracker = dict(
     output_score_thr=0.2,
     per_frame=False,  # True: the Per-Frame baseline (fresh ids every frame)
 )
-# occ_range / embed_dims / num_classes default to the decoder's (LaGS.__init__).
+# grid / embed_dims / num_classes come from the model (LaGS.__init__).
 lags_refiner = dict(
     type='PFTrackRefiner',
     num_heads=8,
@@ -20,4 +20,18 @@ lags_refiner = dict(
     num_future_layers=2,
     enabled=True,  # False: the refiner ablation
 )
-lags_refiner_loss = dict(type='PFTrackRefinerLoss')
+# PF-Track's memory-bank (class + box) and trajectory losses; thing classes come from the decoder.
+lags_refiner_loss = dict(
+    type='PFTrackRefinerLoss',
+    cls_loss=dict(type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0, alpha=0.25, loss_weight=2.0),
+    box_loss=dict(type='mmdet.L1Loss', loss_weight=0.25),
+    traj_loss=dict(type='mmdet.L1Loss', loss_weight=0.5),
+    box_code_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2],
+)
+# The stage-2 model delta shared by every stage-2 config: clips, tracker, refiner and its losses.
+lags_stage2_model = dict(
+    data_preprocessor=dict(type='LaGSClipDataPreprocessor'),
+    tracker=lags_tracker,
+    refiner=lags_refiner,
+    refiner_loss=lags_refiner_loss,
+)

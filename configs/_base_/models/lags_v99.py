@@ -1,5 +1,6 @@
-# LaGS-2s with VoVNetV2-99 on Occ3D-nuScenes: the paper's final configuration (ARCHITECTURE.md).
+# LaGS-2s with VoVNetV2-99 on Occ3D-nuScenes: the paper's final configuration (docs/architecture.md).
 # Every stage is a registered module; swap one by editing its dict (e.g. `encoder` -> COTREncoder).
+# `model.grid` is the one description of the voxel grid: the detector hands it to every stage.
 grid_range = [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4]
 voxel_size = [0.4, 0.4, 0.4]
 embed_dims = 256
@@ -11,6 +12,9 @@ stuff_classes = (0, 11, 12, 13, 14, 15, 16)
 
 model = dict(
     type='LaGS',
+    # 'lidar': grid, labels and GT boxes in the LiDAR frame; the Occ3D-nuScenes configs use 'ego'
+    # (it must equal the pipeline's LaGSGridFrame frame; the model checks it on every sample).
+    grid=dict(range=grid_range, voxel_size=voxel_size, frame='lidar'),
     data_preprocessor=dict(
         type='Det3DDataPreprocessor',
         mean=[123.675, 116.28, 103.53],
@@ -32,10 +36,6 @@ model = dict(
         depth_min=1.0,
         depth_max=45.0,
         downsample=16,
-        grid_min=grid_range[:3],
-        grid_max=grid_range[3:],
-        voxel_size=voxel_size,
-        frame='lidar',
     ),
     # Stage 4: 3D ResNet pyramid V0 (32, 200, 200, 16), V1 (64, 100, 100, 8), V2 (96, 50, 50, 4).
     voxel_backbone=dict(
@@ -44,8 +44,8 @@ model = dict(
     # Stages 5-13: fine (8192 Gaussians from V0) and coarse (512 from V2) streams, 4 layers, SMSA.
     encoder=dict(
         type='LatentGaussianEncoder',
-        streams=[
-            dict(
+        streams=dict(
+            fine=dict(
                 level=0,
                 in_channels=32,
                 num_points=8192,
@@ -58,14 +58,14 @@ model = dict(
                     sca_cfg=dict(num_heads=8, num_points=8),
                 ),
             ),
-            dict(
+            coarse=dict(
                 level=2,
                 in_channels=96,
                 num_points=512,
                 scale_range=(1.0, 3.0),
                 layer=dict(type='LaGSCoarseStreamLayer', num_heads=8, ffn_channels=512, num_cams=num_cams),
             ),
-        ],
+        ),
         num_layers=4,
         embed_dims=embed_dims,
         num_classes=num_occ_classes,
@@ -75,10 +75,8 @@ model = dict(
         splatter=dict(cutoff=3.0),
         merge=dict(pyramid_channels=(32, 64, 96), decoder_channels=(embed_dims, 64, 96)),
         loss_semantic=dict(type='GaussianSemanticLoss', loss_weight=10.0, free_weight=0.25),
-        occ_range=grid_range,
-        voxel_size=voxel_size,
     ),
-    # Stage 14 / 18: 500 instance + 100 semantic queries, 4 layers; merge thresholds.
+    # Stage 14: 500 instance + 100 semantic queries, 4 layers, Hungarian matching + deep supervision.
     decoder=dict(
         type='TrackOccDecoder',
         num_instance_queries=500,
@@ -93,8 +91,58 @@ model = dict(
         thing_classes=thing_classes,
         stuff_classes=stuff_classes,
         free_label=free_label,
-        occ_range=grid_range,
-        score_thr=0.2,
-        mask_thr=0.5,
+        criterion=dict(
+            type='LaGSPanopticCriterion',
+            num_match_points=12544,  # Mask2Former's point count for the matching costs
+            box_code_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2],  # PETR: velocity 0.2
+            inst_cls_loss=dict(
+                type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0, alpha=0.25, loss_weight=2.0
+            ),
+            inst_box_loss=dict(type='mmdet.L1Loss', loss_weight=0.25),
+            # mmdet's sigmoid CrossEntropyLoss passes class_weight to BCE as its positive weight.
+            inst_mask_loss=dict(
+                type='mmdet.CrossEntropyLoss', use_sigmoid=True, class_weight=[8.0], loss_weight=100.0
+            ),
+            inst_dice_loss=dict(
+                type='mmdet.DiceLoss',
+                use_sigmoid=True,
+                activate=True,
+                naive_dice=True,
+                eps=1.0,
+                loss_weight=5.0,
+            ),
+            sem_cls_loss=dict(
+                type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0, alpha=0.25, loss_weight=2.0
+            ),
+            sem_mask_loss=dict(
+                type='mmdet.CrossEntropyLoss', use_sigmoid=True, class_weight=None, loss_weight=5.0
+            ),
+            sem_dice_loss=dict(
+                type='mmdet.DiceLoss',
+                use_sigmoid=True,
+                activate=True,
+                naive_dice=True,
+                eps=1.0,
+                loss_weight=5.0,
+            ),
+            inst_assigner=dict(
+                type='LaGSHungarianAssigner3D',
+                match_costs=[
+                    dict(type='mmdet.FocalLossCost', alpha=0.25, gamma=2.0, weight=2.0),
+                    dict(type='LaGSBBox3DL1Cost', weight=0.25),
+                    dict(type='mmdet.CrossEntropyLossCost', use_sigmoid=True, weight=1.0),
+                    dict(type='mmdet.DiceCost', pred_act=True, eps=1.0, naive_dice=True, weight=1.0),
+                ],
+            ),
+            sem_assigner=dict(
+                type='LaGSHungarianAssigner3D',
+                match_costs=[
+                    dict(type='mmdet.CrossEntropyLossCost', use_sigmoid=True, weight=1.0),
+                    dict(type='mmdet.DiceCost', pred_act=True, eps=1.0, naive_dice=True, weight=1.0),
+                ],
+            ),
+        ),
     ),
+    # Stage 18: the inference merge; its classes come from the decoder.
+    panoptic_fusion_head=dict(type='LaGSPanopticFusionHead', score_thr=0.2, mask_thr=0.5, stuff_mask_thr=0.5),
 )

@@ -2,12 +2,43 @@
 
 from __future__ import annotations
 
+import os.path as osp
+
 import pytest
 import torch
+from mmdet3d.structures import Det3DDataSample
+from mmengine.config import Config
+from mmengine.structures import InstanceData
 
 import lags  # noqa: F401  (registration)
+from lags.structures import GridSpec
 
 GRID = (8, 8, 4)
+#: The grid of the decoder tests: the paper's range in 8 x 8 x 4 voxels (10 x 10 x 1.6 m).
+TEST_GRID = GridSpec((-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), (10.0, 10.0, 1.6))
+REPO_ROOT = osp.dirname(osp.dirname(osp.dirname(osp.dirname(osp.abspath(__file__)))))
+PAPER_MODEL = osp.join(REPO_ROOT, 'configs', '_base_', 'models', 'lags_v99.py')
+
+
+def paper_criterion_cfg(**overrides) -> dict:
+    """``model.decoder.criterion`` of the paper config (its loss weights and matching costs)."""
+    cfg = Config.fromfile(PAPER_MODEL).model.decoder.criterion.to_dict()
+    cfg.update(overrides)
+    return cfg
+
+
+def as_sample(gt: dict) -> Det3DDataSample:
+    """A GT dict of this file as the data sample ``LaGSPackOccInputs`` would pack."""
+    sample = Det3DDataSample()
+    for key in ('gt_pano_sem', 'gt_pano_inst', 'mask_camera'):
+        if key in gt:
+            sample.set_field(gt[key], key)
+    inst = InstanceData()
+    inst.bboxes_3d = gt['gt_bboxes_3d']
+    inst.labels_3d = gt['gt_labels_3d']
+    inst.instance_ids = gt['gt_instance_ids']
+    sample.gt_instances_3d = inst
+    return sample
 
 
 def make_lidar2img(
@@ -42,7 +73,8 @@ def tiny_decoder_cfg(**overrides) -> dict:
         pos_num_feats=16,
         dropout=0.0,
         position_embedding=dict(depth_num=8),
-        criterion=dict(num_match_points=64),
+        criterion=paper_criterion_cfg(num_match_points=64),
+        grid=TEST_GRID,
     )
     cfg.update(overrides)
     return cfg

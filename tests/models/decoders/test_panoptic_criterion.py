@@ -10,15 +10,22 @@ from mmengine.structures import InstanceData
 
 from lags.models.task_modules import encode_boxes_3d
 
-from .conftest import GRID, empty_gt, scene_gt
+from .conftest import GRID, as_sample, empty_gt, paper_criterion_cfg, scene_gt
 
 THINGS = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10)
 STUFF = (0, 11, 12, 13, 14, 15, 16)
 BIG = 12.0
 
 
+CLASSES = dict(thing_classes=THINGS, stuff_classes=STUFF, free_label=17)
+
+
 def _criterion(**kw):
-    return MODELS.build(dict(type='LaGSPanopticCriterion', num_match_points=64, **kw))
+    return MODELS.build(paper_criterion_cfg(num_match_points=64, **CLASSES, **kw))
+
+
+def _losses(crit, layers, volume, gts, **kw) -> dict:
+    return crit(layers, volume, [as_sample(g) for g in gts], **kw).losses
 
 
 def _perfect(
@@ -70,7 +77,7 @@ def test_targets_visible_region_and_boxless_instance():
     gt = scene_gt()
     gt['gt_pano_inst'][7, 0, 1], gt['gt_pano_sem'][7, 0, 1] = 12, 7  # a pedestrian without a box
     gt['gt_pano_sem'][0, 7, 1] = 255  # ignored voxel
-    t = _criterion().prepare_targets(gt, GRID, torch.device('cpu'))
+    t = _criterion().prepare_targets(as_sample(gt), GRID, torch.device('cpu'))
     assert len(t['vis_idx']) == 8 * 8 * 3 - 1  # top layer invisible, one ignored voxel
     inst = t['inst']
     assert inst.labels.tolist() == [3, 3, 6, 6]  # logit indices of car, car, pedestrian, pedestrian
@@ -85,7 +92,7 @@ def test_empty_frame_losses_finite_and_class_loss_positive():
     crit = _criterion()
     layer = _random_layer(requires_grad=True)
     volume = torch.randn(1, 8, *GRID, requires_grad=True)
-    losses = crit([layer, layer], volume, [empty_gt()])
+    losses = _losses(crit, [layer, layer], volume, [empty_gt()])
     assert set(losses) == {
         p + k
         for p in ('', 'd0.')
@@ -110,13 +117,13 @@ def test_empty_frame_losses_finite_and_class_loss_positive():
 def test_invisible_frame_losses_finite():
     gt = scene_gt()
     gt['mask_camera'][:] = False
-    losses = _criterion()([_random_layer()], torch.randn(1, 8, *GRID), [gt])
+    losses = _losses(_criterion(), [_random_layer()], torch.randn(1, 8, *GRID), [gt])
     assert all(torch.isfinite(v) for v in losses.values())
     assert losses['loss_inst_box'] > 0  # boxes are supervised even when no voxel is visible
 
 
 def test_non_empty_frame_every_loss_positive():
-    losses = _criterion()([_random_layer()], torch.randn(1, 8, *GRID), [scene_gt()])
+    losses = _losses(_criterion(), [_random_layer()], torch.randn(1, 8, *GRID), [scene_gt()])
     for k, v in losses.items():
         assert torch.isfinite(v) and v > 0, k
 
@@ -125,7 +132,7 @@ def test_perfect_prediction_beats_shuffled_one():
     gt = scene_gt()
     crit = _criterion()
     layer, volume = _perfect(gt)
-    perfect = crit([layer], volume, [gt])
+    perfect = _losses(crit, [layer], volume, [gt])
     for k in ('loss_inst_box', 'loss_inst_mask', 'loss_inst_dice', 'loss_sem_mask', 'loss_sem_dice'):
         assert perfect[k] < 1e-3, (k, float(perfect[k]))
     # Swap the masks of the three instance queries (class and box stay): no assignment is right for all.
@@ -137,7 +144,7 @@ def test_perfect_prediction_beats_shuffled_one():
     sem = layer['sem_cls_logits'].clone()
     sem[0, [3, 1]] = layer['sem_cls_logits'][0, [1, 3]]
     shuffled['sem_cls_logits'] = sem
-    worse = crit([shuffled], volume, [gt])
+    worse = _losses(crit, [shuffled], volume, [gt])
     inst = lambda d: sum(v for k, v in d.items() if 'inst' in k)  # noqa: E731
     assert inst(worse) > inst(perfect) + 1.0
     assert worse['loss_sem_cls'] > perfect['loss_sem_cls'] + 1.0
@@ -155,7 +162,7 @@ def test_mask_losses_hand_computed_with_pos_weight_and_visible_region():
     torch.manual_seed(3)
     layer = _random_layer(q_inst=1)
     volume = torch.randn(1, 8, *GRID)
-    losses = _criterion()([layer], volume, [gt])
+    losses = _losses(_criterion(), [layer], volume, [gt])
     logits = torch.einsum('c,cxyz->xyz', layer['inst_mask_embed'][0, 0], volume[0])
     vis = gt['mask_camera']
     target = (gt['gt_pano_inst'] == 9)[vis].float()
@@ -177,22 +184,22 @@ def test_bad_gt_raises():
     gt = scene_gt()
     del gt['mask_camera']
     with pytest.raises(KeyError, match='mask_camera'):
-        crit.prepare_targets(gt, GRID, torch.device('cpu'))
+        crit.prepare_targets(as_sample(gt), GRID, torch.device('cpu'))
     gt = scene_gt()
     gt['gt_labels_3d'] = torch.tensor([4, 11, 7])
     with pytest.raises(ValueError, match=r'classes \[11\] outside thing_classes'):
-        crit.prepare_targets(gt, GRID, torch.device('cpu'))
+        crit.prepare_targets(as_sample(gt), GRID, torch.device('cpu'))
     with pytest.raises(ValueError, match='gt_pano_sem has shape'):
-        crit.prepare_targets(scene_gt(), (8, 8, 5), torch.device('cpu'))
+        crit.prepare_targets(as_sample(scene_gt()), (8, 8, 5), torch.device('cpu'))
     with pytest.raises(ValueError, match='disjoint'):
-        MODELS.build(dict(type='LaGSPanopticCriterion', stuff_classes=(0, 4)))
+        MODELS.build(paper_criterion_cfg(**dict(CLASSES, stuff_classes=(0, 4))))
 
 
 def test_track_queries_keep_their_gt_and_lost_tracks_are_negatives():
     gt = scene_gt()  # GT ids 3, 9, 5 at index 0, 1, 2
     layer, volume = _perfect(gt, inst_slots=(4, 0, 2))
     crit = _criterion()
-    targets = crit.prepare_targets(gt, GRID, torch.device('cpu'))
+    targets = crit.prepare_targets(as_sample(gt), GRID, torch.device('cpu'))
     feats = volume[0].flatten(1)[:, targets['vis_idx']]
     pred = InstanceData(scores=layer['inst_cls_logits'][0], bboxes=layer['inst_boxes'][0])
     inds_free = crit._match_instances(pred, targets['inst'], feats, layer['inst_mask_embed'][0], None)
@@ -204,14 +211,15 @@ def test_track_queries_keep_their_gt_and_lost_tracks_are_negatives():
     assert inds[0] == 0  # lost track: negative, although it predicts GT 9 perfectly
     assert inds[1] == 2  # keeps GT id 9
     assert inds[2:].tolist() == [3, 0, 1, 0]  # the other GT go to the detection queries
-    losses = crit([layer], volume, [gt], track_gt_ids=[torch.tensor([77, 9])])
-    assert losses['loss_inst_mask'] > 1.0  # the track's (wrong) mask is now supervised
+    result = crit([layer], volume, [as_sample(gt)], track_gt_ids=[torch.tensor([77, 9])])
+    assert result.losses['loss_inst_mask'] > 1.0  # the track's (wrong) mask is now supervised
+    # The assignment in GT ids (0 = NO_GT): query 1 keeps id 9, the detections take 3 and 5.
+    assert result.assigned_ids[0].tolist() == [0, 9, 5, 0, 3, 0]
 
 
-def test_decoder_loss_checks_track_gt_ids():
+def test_decoder_loss_checks_track_gt_ids(decoder_cfg):
     dec = MODELS.build(
-        dict(
-            type='TrackOccDecoder',
+        decoder_cfg(
             num_instance_queries=2,
             num_semantic_queries=2,
             num_layers=1,
@@ -226,7 +234,9 @@ def test_decoder_loss_checks_track_gt_ids():
     layer, volume = _perfect(scene_gt(), q_inst=4, q_sem=2, inst_slots=(3, 0, 2), sem_slots=(1, 0))
     out = dict(layers=[layer], num_track_queries=2)
     assert torch.isfinite(
-        dec.loss(out, volume, [scene_gt()], track_gt_ids=[torch.tensor([3, 0])])['loss_inst_cls']
+        dec.loss(out, volume, [as_sample(scene_gt())], track_gt_ids=[torch.tensor([3, 0])]).losses[
+            'loss_inst_cls'
+        ]
     )
     with pytest.raises(ValueError, match='track_gt_ids'):
-        dec.loss(out, volume, [scene_gt()], track_gt_ids=[torch.tensor([3])])
+        dec.loss(out, volume, [as_sample(scene_gt())], track_gt_ids=[torch.tensor([3])])

@@ -1,4 +1,4 @@
-"""TrackOccDecoder: build from config, shapes per layer, gradients, track queries, predict."""
+"""TrackOccDecoder: build from config, shapes per layer, gradients, track queries."""
 
 from __future__ import annotations
 
@@ -6,8 +6,18 @@ import pytest
 import torch
 from mmdet3d.registry import MODELS
 
-from .conftest import GRID, empty_gt, make_lidar2img, scene_gt, tiny_decoder_cfg
-from .test_panoptic_criterion import _perfect
+from lags.models.decoders import LaGSPanopticFusionHead
+from lags.structures import GridSpec
+
+from .conftest import (
+    GRID,
+    as_sample,
+    empty_gt,
+    make_lidar2img,
+    paper_criterion_cfg,
+    scene_gt,
+    tiny_decoder_cfg,
+)
 
 B, N, C = 2, 2, 32
 
@@ -46,9 +56,10 @@ def test_shapes_of_every_layer_and_gradients_reach_inputs():
         assert layer['sem_cls_logits'].shape == (B, 4, 7)
         assert layer['sem_mask_embed'].shape == (B, 4, C)
         centre = layer['inst_boxes'][..., :3]
-        assert (centre >= dec.range_min).all() and (centre <= dec.range_min + dec.range_size).all()
+        lo, hi = torch.tensor(dec.grid.min), torch.tensor(dec.grid.max)
+        assert (centre >= lo).all() and (centre <= hi).all()
     assert out['inst_queries'].shape == (B, 6, C) and out['inst_ref_points'].shape == (B, 6, 3)
-    losses = dec.loss(out, inp['volume'], [scene_gt(), empty_gt()])
+    losses = dec.loss(out, inp['volume'], [as_sample(scene_gt()), as_sample(empty_gt())]).losses
     assert len(losses) == 14 and all(torch.isfinite(v) for v in losses.values())
     sum(losses.values()).backward()
     for name in ('volume', 'gauss_feats'):
@@ -60,9 +71,7 @@ def test_reference_points_are_refined_by_the_box_centres():
     dec = _build()
     out = dec(**_inputs())
     first = out['layers'][0]
-    torch.testing.assert_close(
-        dec.range_min + first['inst_centre01'] * dec.range_size, first['inst_boxes'][..., :3]
-    )
+    torch.testing.assert_close(dec.grid.denormalise(first['inst_centre01']), first['inst_boxes'][..., :3])
     torch.testing.assert_close(out['inst_ref_points'], out['layers'][-1]['inst_centre01'])
 
 
@@ -105,50 +114,10 @@ def test_bad_inputs_raise():
         dec(**{**inp, 'img_feats': inp['img_feats'] * 2})
     with pytest.raises(ValueError, match='volume must be'):
         dec(**{**inp, 'volume': torch.zeros(B, 16, *GRID)})
-    with pytest.raises(ValueError, match='occ_range'):
-        _build(occ_range=(0, 0, 0, -1, 1, 1))
-
-
-def test_predict_keys_shapes_and_perfect_case():
-    dec = _build()
-    dec.eval()
-    inp = _inputs()
-    with torch.no_grad():
-        res = dec.predict(dec(**inp), inp['volume'])
-    assert len(res) == B
-    assert set(res[0]) == {
-        'pano_sem',
-        'pano_inst',
-        'inst_query_idx',
-        'inst_scores',
-        'inst_labels',
-        'inst_boxes',
-    }
-    assert res[0]['pano_sem'].shape == GRID and res[0]['pano_inst'].shape == GRID
-    assert res[0]['pano_sem'].dtype == torch.long
-
-    # Predictions that are right everywhere give back the GT labelling (ids = query index + 1).
-    gt = scene_gt()
-    layer, volume = _perfect(gt, chans=8)
-    dec8 = _build(embed_dims=8, num_heads=2, deform_heads=2)
-    [pred] = dec8.predict(dict(layers=[layer]), volume)
-    assert torch.equal(pred['pano_sem'], gt['gt_pano_sem'])
-    slot_of_id = {3: 4, 9: 0, 5: 2}
-    expected_inst = gt['gt_pano_inst'].clone()
-    for iid, slot in slot_of_id.items():
-        expected_inst[gt['gt_pano_inst'] == iid] = slot + 1
-    assert torch.equal(pred['pano_inst'], expected_inst)
-    assert sorted(pred['inst_query_idx'].tolist()) == [0, 2, 4]
-    torch.testing.assert_close(pred['inst_boxes'][pred['inst_query_idx'] == 0][0], gt['gt_bboxes_3d'][1])
-    [pred_t] = dec8.predict(dict(layers=[layer]), volume, inst_ids=[torch.arange(100, 106)])
-    assert set(pred_t['pano_inst'].unique().tolist()) == {0, 100, 102, 104}
-    # Merging in chunks of voxels changes nothing.
-    [pred_c] = _build(embed_dims=8, num_heads=2, deform_heads=2, predict_chunk_voxels=7).predict(
-        dict(layers=[layer]), volume
-    )
-    assert torch.equal(pred_c['pano_sem'], pred['pano_sem']) and torch.equal(
-        pred_c['pano_inst'], pred['pano_inst']
-    )
+    with pytest.raises(ValueError, match='GridSpec: range'):
+        _build(grid=dict(range=(0, 0, 0, -1, 1, 1), voxel_size=(1, 1, 1)))
+    with pytest.raises(TypeError, match="missing .*'criterion'"):
+        MODELS.build({k: v for k, v in tiny_decoder_cfg().items() if k != 'criterion'})
 
 
 def test_mask_logits_is_the_per_voxel_dot_product():
@@ -160,7 +129,9 @@ def test_mask_logits_is_the_per_voxel_dot_product():
 
 @pytest.mark.full_size
 def test_paper_size_forward_on_cpu():
-    dec = MODELS.build(dict(type='TrackOccDecoder'))  # 500 + 100 queries, 4 layers, C 256
+    paper_grid = GridSpec((-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), (0.4, 0.4, 0.4))
+    # 500 + 100 queries, 4 layers, C 256 (the module defaults are the paper's)
+    dec = MODELS.build(dict(type='TrackOccDecoder', grid=paper_grid, criterion=paper_criterion_cfg()))
     dec.init_weights()
     dec.eval()
     torch.manual_seed(0)
@@ -174,7 +145,7 @@ def test_paper_size_forward_on_cpu():
     )
     with torch.no_grad():
         out = dec(**inp)
-        res = dec.predict(out, inp['volume'])
+        res = LaGSPanopticFusionHead(dec.thing_classes, dec.stuff_classes, dec.free_label)(out, inp['volume'])
     assert len(out['layers']) == 4
     assert out['layers'][-1]['inst_cls_logits'].shape == (1, 500, 10)
     assert out['layers'][-1]['sem_mask_embed'].shape == (1, 100, 256)

@@ -1,73 +1,52 @@
-"""LaGS with tracking: clip training (stage 2) detaching, refiner losses, sequential inference."""
+"""LaGS with tracking, built from the smoke stage-2 config: clip training (detaching, refiner losses,
+a track keeps its GT) and sequential inference (reset by the data, ids from the tracker)."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
-from mmdet3d.registry import MODELS
 from mmengine.dataset import pseudo_collate
-from mmengine.registry import init_default_scope
 
-import lags  # noqa: F401  (registration)
+from lags.structures import NO_GT
 
-from .test_lags_detector import _sample
-from .tiny_config import OCC_RANGE, tiny_lags_cfg
+from ._smoke import CAR_ID, build_smoke_model, frame_results, pack
 
-
-def tracking_cfg(per_frame: bool = False) -> dict:
-    cfg = tiny_lags_cfg()
-    cfg['data_preprocessor']['type'] = 'LaGSClipDataPreprocessor'
-    cfg['tracker'] = dict(type='LaGSRuntimeTracker', per_frame=per_frame)  # occ_range from the decoder
-    cfg['refiner'] = dict(type='PFTrackRefiner', num_heads=4, ffn_dims=64, pos_num_feats=16)
-    cfg['refiner_loss'] = dict(type='PFTrackRefinerLoss')
-    return cfg
-
-
-def _frame(t: int, sequence_start: bool, scene: str = 'scene-a'):
-    img, sample = _sample(t)
-    ego2global = np.eye(4)
-    ego2global[0, 3] = 0.5 * t  # the ego drives along x
-    sample.set_metainfo(
-        dict(
-            ego2global=ego2global,
-            lidar2ego=np.eye(4),
-            timestamp=0.5 * t,
-            sequence_start=sequence_start,
-            scene_token=scene,
-            frame_idx=t,
-        )
-    )
-    return img, sample
+EGO_SPEED, FRAME_DT = 1.0, 0.5  # m/s along x, seconds between frames
 
 
 @pytest.fixture(scope='module')
 def model():
-    init_default_scope('mmdet3d')
-    torch.manual_seed(0)
-    return MODELS.build(tracking_cfg())
+    return build_smoke_model(stage=2)
+
+
+def _frame(model, t: int, start: bool):
+    results = frame_results(model, t, ego_x=EGO_SPEED * FRAME_DT * t, timestamp=FRAME_DT * t, start=start)
+    return pack(results)
 
 
 def _clip_batch(model, num_frames=2):
-    frames = [_frame(t, t == 0) for t in range(num_frames)]
+    frames = [_frame(model, t, t == 0) for t in range(num_frames)]
     # One dataset item of a clip, collated as the dataloader does.
     item = dict(inputs=dict(img=torch.stack([f[0] for f in frames])), data_samples=[f[1] for f in frames])
     return model.data_preprocessor(pseudo_collate([item]), training=True)
 
 
-def test_tracking_parts_take_the_decoders_sizes(model):
-    assert model.runtime_tracker.occ_range == OCC_RANGE
-    assert model.refiner.embed_dims == 32 and model.refiner.num_classes == len(model.decoder.thing_classes)
+def test_tracking_parts_take_the_models_grid_and_the_decoders_sizes(model):
+    assert model.runtime_tracker.grid is model.grid and model.refiner.grid is model.grid
+    assert model.refiner.embed_dims == model.decoder.embed_dims == 64
+    assert model.refiner.num_classes == len(model.decoder.thing_classes)
+    assert model.refiner_loss.thing_classes == model.decoder.thing_classes
 
 
 def test_clip_preprocessor_stacks_frames(model):
     data = _clip_batch(model, 3)
-    assert data['inputs']['imgs'].shape == (1, 3, 2, 3, 64, 96)
+    assert data['inputs']['imgs'].shape == (1, 3, 6, 3, 64, 128)  # 112 padded to pad_size_divisor 32
     assert len(data['data_samples']) == 1 and len(data['data_samples'][0]) == 3
 
 
 def test_clip_losses_include_the_refiner_and_are_finite(model):
     model.train()
+    model.zero_grad()
     data = _clip_batch(model, 2)
     losses = model(data['inputs'], data['data_samples'], mode='loss')
     for key in ('loss_refine_cls', 'loss_refine_box', 'loss_traj', 'loss_inst_mask', 'loss_depth'):
@@ -86,25 +65,38 @@ def test_second_frame_loss_reaches_the_refiner_but_not_the_first_frames_decoder(
     first_out, _ = frames[0]
     second_out, second_losses = frames[1]
     # The matched car of frame 0 became a track of frame 1.
-    assert second_out['decoder']['num_track_queries'] >= 1
-    first_queries = first_out['decoder']['inst_queries']
+    assert second_out.decoder['num_track_queries'] >= 1
+    first_queries = first_out.decoder['inst_queries']
     loss = sum(v for k, v in second_losses.items() if k.startswith('loss_inst') or k.startswith('d0.'))
-    refiner_params = [p for p in model.refiner.parameters()]
+    refiner_params = list(model.refiner.parameters())
     grads = torch.autograd.grad(loss, [first_queries, *refiner_params], allow_unused=True)
     assert grads[0] is None, 'the first frame decoder received gradient from the second frame'
     assert any(g is not None and g.abs().sum() > 0 for g in grads[1:]), 'no gradient reached the refiner'
 
 
-def test_a_track_keeps_its_gt_over_the_clip(model):
+def test_a_track_keeps_its_gt_over_the_clip_and_the_refiner_targets_follow_it(model):
     model.train()
     data = _clip_batch(model, 3)
-    frames = list(model.iter_clip(data['inputs']['imgs'][0], data['data_samples'][0]))
-    for out, _ in frames[1:]:
-        frame = out['frame']
-        n_tracks = out['decoder']['num_track_queries']
-        # the car (id 7) is carried by a track, not re-matched among the new detection queries
-        assert (frame.gt_index[:n_tracks] == 7).sum() == 1
-        assert (frame.gt_index[n_tracks:] == 7).sum() == 0
+    clip = data['data_samples'][0]
+    frames = list(model.iter_clip(data['inputs']['imgs'][0], clip))
+    for t, (out, _) in enumerate(frames):
+        frame, n_tracks = out.frame, out.decoder['num_track_queries']
+        if t > 0:
+            # the car is carried by a track, not re-matched among the new detection queries
+            assert (frame.gt_ids[:n_tracks] == CAR_ID).sum() == 1
+            assert (frame.gt_ids[n_tracks:] == CAR_ID).sum() == 0
+        labels, gt_boxes, gt_future, valid = model.refiner_loss.targets(out.refined, clip, t)
+        car = (out.refined.gt_ids == CAR_ID).nonzero().squeeze(1)
+        assert len(car) == 1 and int(labels[car]) == model.decoder.thing_classes.index(4)
+        others = out.refined.gt_ids == NO_GT
+        assert (labels[others] == len(model.decoder.thing_classes)).all()
+        # The car keeps its place in the grid while the ego drives +x: seen from frame t it moves
+        # +x by the ego's step every frame.
+        steps = int(valid[car].sum())
+        assert steps == len(clip) - 1 - t
+        if steps:
+            expected = torch.tensor([EGO_SPEED * FRAME_DT, 0.0]).expand(steps, 2)
+            torch.testing.assert_close(gt_future[car[0], :steps], expected, atol=1e-5, rtol=0)
 
 
 def _predict_sequence(model, starts):
@@ -112,7 +104,7 @@ def _predict_sequence(model, starts):
     ids = []
     with torch.no_grad():
         for t, start in enumerate(starts):
-            img, sample = _frame(t, start)
+            img, sample = _frame(model, t, start)
             data = model.data_preprocessor(
                 dict(inputs=dict(img=[img]), data_samples=[sample]), training=False
             )
@@ -123,11 +115,11 @@ def _predict_sequence(model, starts):
 
 def test_sequential_inference_resets_at_sequence_start_and_ids_come_from_the_tracker(model):
     # Force every query to be born so that ids exist without training: lower the thresholds.
-    tracker = model.runtime_tracker
+    tracker, fusion = model.runtime_tracker, model.panoptic_fusion_head
     saved = tracker.birth_score_thr, tracker.output_score_thr, tracker.track_score_thr
     tracker.birth_score_thr = tracker.output_score_thr = tracker.track_score_thr = -1.0
-    saved_thr = model.decoder.score_thr
-    model.decoder.score_thr = 0.0
+    saved_thr = fusion.score_thr
+    fusion.score_thr = 0.0
     try:
         _predict_sequence(model, [True, False])
         assert tracker.next_id > 1
@@ -135,17 +127,15 @@ def test_sequential_inference_resets_at_sequence_start_and_ids_come_from_the_tra
         born_in_first_frame = tracker.next_id - 1
         ids = _predict_sequence(model, [True])
         assert tracker.next_id - 1 == born_in_first_frame  # the new sequence restarted the ids
-        assert all(0 < i <= born_in_first_frame for i in ids[0])
+        assert ids[0] and all(0 < i <= born_in_first_frame for i in ids[0])
     finally:
         tracker.birth_score_thr, tracker.output_score_thr, tracker.track_score_thr = saved
-        model.decoder.score_thr = saved_thr
+        fusion.score_thr = saved_thr
 
 
-def test_tracking_inference_rejects_batches():
-    init_default_scope('mmdet3d')
-    model = MODELS.build(tracking_cfg())
+def test_tracking_inference_rejects_batches(model):
     model.eval()
-    items = [_frame(0, True), _frame(1, False)]
+    items = [_frame(model, 0, True), _frame(model, 1, False)]
     data = model.data_preprocessor(
         dict(inputs=dict(img=[i for i, _ in items]), data_samples=[s for _, s in items]), training=False
     )

@@ -4,6 +4,9 @@ import pytest
 import torch
 
 from lags.models.layers import LaGSFourierPositionalEncoding, fourier_features
+from lags.structures import GridSpec
+
+GRID = GridSpec((-2.0, -4.0, 0.0, 2.0, 4.0, 1.0), (0.5, 0.5, 0.25))
 
 
 def test_fourier_features_match_hand_formula():
@@ -19,8 +22,8 @@ def test_fourier_features_match_hand_formula():
 
 
 def test_module_normalises_by_range_before_encoding():
-    occ_range = (-2.0, -4.0, 0.0, 2.0, 4.0, 1.0)
-    pe = LaGSFourierPositionalEncoding(embed_dims=16, num_frequencies=4, occ_range=occ_range).double()
+    pe = LaGSFourierPositionalEncoding(grid=GRID, embed_dims=16, num_frequencies=4).double()
+    assert pe.grid is GRID
     coords = torch.tensor([[[0.0, 2.0, 0.25], [-2.0, -4.0, 1.0]]], dtype=torch.float64)
     expected01 = torch.tensor([[[0.5, 0.75, 0.25], [0.0, 0.0, 1.0]]], dtype=torch.float64)
     torch.testing.assert_close(pe.normalise(coords), expected01)
@@ -28,8 +31,20 @@ def test_module_normalises_by_range_before_encoding():
     assert pe(coords).shape == (1, 2, 16)
 
 
+def test_range_is_float32_then_cast_like_the_float32_model():
+    # 5.4 is not a float32 number: a float64 input is normalised with the float32 range cast to
+    # float64 (what the float32 model's buffers gave), not with the exact float64 range.
+    pe = LaGSFourierPositionalEncoding(grid=dict(range=(-40, -40, -1, 40, 40, 5.4), voxel_size=(0.4,) * 3))
+    top = torch.tensor([[[0.0, 0.0, 5.4]]], dtype=torch.float64)
+    z_max32 = torch.tensor(5.4, dtype=torch.float32).double()
+    expected = (5.4 + 1.0) / (z_max32 + 1.0)
+    assert pe.normalise(top)[0, 0, 2].item() == expected.item() != 1.0
+
+
 def test_bad_arguments_raise():
-    with pytest.raises(ValueError, match='occ_range'):
-        LaGSFourierPositionalEncoding(occ_range=(0.0, 1.0))
+    with pytest.raises(ValueError, match='range needs 6 values'):
+        LaGSFourierPositionalEncoding(grid=dict(range=(0.0, 1.0), voxel_size=(1.0,) * 3))
+    with pytest.raises(TypeError, match='grid'):
+        LaGSFourierPositionalEncoding(embed_dims=8)
     with pytest.raises(ValueError, match='coords'):
-        LaGSFourierPositionalEncoding(embed_dims=8)(torch.zeros(1, 2, 2))
+        LaGSFourierPositionalEncoding(grid=GRID, embed_dims=8)(torch.zeros(1, 2, 2))

@@ -3,6 +3,9 @@ import torch
 
 from lags import ops
 from lags.models.encoders import GaussianSplatter
+from lags.structures import GridSpec
+
+GRID = GridSpec((0.0, 0.0, 0.0, 1.6, 1.6, 0.8), (0.4, 0.4, 0.4))
 
 
 def gaussians(dtype=torch.float32, g=5, c=4):
@@ -16,10 +19,8 @@ def gaussians(dtype=torch.float32, g=5, c=4):
 
 
 def test_splatter_equals_the_op_with_its_geometry():
-    splatter = GaussianSplatter(
-        occ_range=(0.0, 0.0, 0.0, 1.6, 1.6, 0.8), voxel_size=(0.4, 0.4, 0.4), cutoff=2.5
-    )
-    assert splatter.grid_shape == (4, 4, 2)
+    splatter = GaussianSplatter(grid=GRID, cutoff=2.5)
+    assert splatter.grid is GRID and splatter.grid.shape == (4, 4, 2)
     args = gaussians(torch.float64)
     occ, feat = splatter(*args)
     ref_occ, ref_feat = ops.gaussian_splat(
@@ -36,7 +37,7 @@ def test_splatter_equals_the_op_with_its_geometry():
 
 
 def test_splatter_runs_in_float32_under_bf16_autocast():
-    splatter = GaussianSplatter(occ_range=(0.0, 0.0, 0.0, 1.6, 1.6, 0.8))
+    splatter = GaussianSplatter(grid=GRID.to_dict())
     args = [a.bfloat16() for a in gaussians()]
     with torch.autocast('cpu', dtype=torch.bfloat16):
         occ, feat = splatter(*args)
@@ -44,12 +45,30 @@ def test_splatter_runs_in_float32_under_bf16_autocast():
 
 
 def test_bad_geometry_raises():
-    with pytest.raises(ValueError, match='whole number'):
-        GaussianSplatter(occ_range=(0.0, 0.0, 0.0, 1.5, 1.6, 0.8), voxel_size=(0.4, 0.4, 0.4))
+    with pytest.raises(ValueError, match='whole, positive number'):
+        GaussianSplatter(grid=dict(range=(0.0, 0.0, 0.0, 1.5, 1.6, 0.8), voxel_size=(0.4, 0.4, 0.4)))
+    with pytest.raises(TypeError, match='grid'):
+        GaussianSplatter(cutoff=3.0)
+
+
+def test_grid_corner_and_voxel_edges_are_float32_cast_to_the_compute_dtype():
+    # Centres at -0.8 + (k + 0.5) * 0.4 in float32 arithmetic cast to float64: a Gaussian on the
+    # float32 centre of voxel (0, 0, 0) of this grid has its maximum weight there.
+    grid = GridSpec((-3.2, -3.2, -0.8, 3.2, 3.2, 0.8), (0.4, 0.4, 0.4))
+    splatter = GaussianSplatter(grid=grid, cutoff=3.0, backend='torch')
+    lo32 = torch.tensor(grid.min, dtype=torch.float32)
+    vs32 = torch.tensor(grid.voxel_size, dtype=torch.float32)
+    args = list(gaussians(torch.float64, g=1))
+    args[0] = (lo32.double() + 0.5 * vs32.double()).view(1, 1, 3)
+    ref = ops.gaussian_splat(*args, lo32.double(), vs32.double(), grid.shape, cutoff=3.0, backend='torch')
+    out = splatter(*args)
+    for a, b in zip(out, ref):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert out[0].shape == (1, 16, 16, 4)
 
 
 def test_backend_is_configurable_and_engines_agree():
-    geometry = dict(occ_range=(0.0, 0.0, 0.0, 1.6, 1.6, 0.8), voxel_size=(0.4, 0.4, 0.4))
+    geometry = dict(grid=GRID)
     args = gaussians(torch.float64)
     fused = GaussianSplatter(**geometry, backend='cpp')(*args)
     chunked = GaussianSplatter(**geometry, backend='torch')(*args)

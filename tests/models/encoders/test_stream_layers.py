@@ -5,6 +5,7 @@ import torch
 
 from lags.models.layers import (
     LaGSCoarseStreamLayer,
+    LaGSCOTRVoxelLayer,
     LaGSFineStreamLayer,
     LaGSSerializedWindowAttention,
     LaGSSpatialCrossAttention,
@@ -12,8 +13,11 @@ from lags.models.layers import (
     project_to_cameras,
     serialization_order,
 )
+from lags.structures import GridSpec
 
-from ._helpers import IMG_SHAPE, SMALL_RANGE, camera_lidar2img, small_scene
+from ._helpers import IMG_SHAPE, SMALL_RANGE, SMALL_VOXEL, camera_lidar2img, small_scene
+
+SMALL_GRID_SPEC = GridSpec(SMALL_RANGE, SMALL_VOXEL)
 
 C = 32
 
@@ -33,7 +37,8 @@ def permuted(perm, *tensors):
 
 def test_wsa_matches_dense_band_attention_in_curve_order():
     torch.manual_seed(0)
-    attn = LaGSSerializedWindowAttention(C, num_heads=4, window=6, occ_range=SMALL_RANGE).double()
+    attn = LaGSSerializedWindowAttention(grid=SMALL_GRID_SPEC, embed_dims=C, num_heads=4, window=6).double()
+    assert attn.grid is SMALL_GRID_SPEC
     x, pos, coords = (t.double() for t in random_points(40, 1))
     out = attn(x, pos, coords)
     perm, _ = serialization_order(coords, SMALL_RANGE)
@@ -99,7 +104,7 @@ def test_stream_layers_are_equivariant_to_point_permutations(layer_cls):
     torch.manual_seed(0)
     kwargs = dict(embed_dims=C, num_heads=4, ffn_channels=48)
     if layer_cls is LaGSFineStreamLayer:
-        kwargs.update(window=8, occ_range=SMALL_RANGE, sca_cfg=dict(num_heads=4, num_points=2))
+        kwargs.update(window=8, grid=SMALL_GRID_SPEC, sca_cfg=dict(num_heads=4, num_points=2))
     else:
         kwargs.update(num_cams=2)
     layer = layer_cls(**kwargs).double().eval()
@@ -117,7 +122,9 @@ def test_stream_layers_are_equivariant_to_point_permutations(layer_cls):
 def test_smsa_is_equivariant_and_mixes_streams():
     torch.manual_seed(0)
     smsa = (
-        SMSALayer(num_streams=2, embed_dims=C, num_heads=4, window=8, occ_range=SMALL_RANGE).double().eval()
+        SMSALayer(grid=SMALL_GRID_SPEC.to_dict(), num_streams=2, embed_dims=C, num_heads=4, window=8)
+        .double()
+        .eval()
     )
     fine = [t.double() for t in random_points(50, 3)]
     coarse = [t.double() for t in random_points(12, 4)]
@@ -134,3 +141,38 @@ def test_smsa_is_equivariant_and_mixes_streams():
     assert not torch.allclose(out_c[0], out[0])
     with pytest.raises(ValueError, match='streams'):
         smsa([fine[0]], [fine[1]], [fine[2]])
+
+
+def test_layers_hand_the_grid_to_their_window_attention():
+    smsa = SMSALayer(grid=SMALL_GRID_SPEC.to_dict(), num_streams=2, embed_dims=C, num_heads=4, window=8)
+    fine = LaGSFineStreamLayer(grid=SMALL_GRID_SPEC, embed_dims=C, num_heads=4, window=8, ffn_channels=48)
+    assert smsa.grid == SMALL_GRID_SPEC and smsa.attn.grid == SMALL_GRID_SPEC
+    assert fine.grid is SMALL_GRID_SPEC and fine.self_attn.grid is SMALL_GRID_SPEC
+    for cls in (LaGSSerializedWindowAttention, SMSALayer, LaGSFineStreamLayer):
+        with pytest.raises(TypeError, match='grid'):
+            cls(embed_dims=C, num_heads=4)
+
+
+def test_fine_layer_shares_embed_dims_and_levels_with_its_cross_attention():
+    fine = LaGSFineStreamLayer(
+        grid=SMALL_GRID_SPEC, embed_dims=C, num_heads=4, num_levels=2, dropout=0.1, sca_cfg=dict(num_heads=2)
+    )
+    sca = fine.cross_attn
+    assert isinstance(sca, LaGSSpatialCrossAttention) and sca.num_levels == 2
+    assert sca.attn.embed_dims == C and sca.attn.num_heads == 2 and sca.attn.dropout.p == 0.1
+    # dropout is only a default: sca_cfg may give its own.
+    own = LaGSFineStreamLayer(grid=SMALL_GRID_SPEC, embed_dims=C, num_heads=4, sca_cfg=dict(dropout=0.3))
+    assert own.cross_attn.attn.dropout.p == 0.3
+    with pytest.raises(ValueError, match='embed_dims'):
+        LaGSFineStreamLayer(grid=SMALL_GRID_SPEC, embed_dims=C, num_heads=4, sca_cfg=dict(embed_dims=16))
+    with pytest.raises(ValueError, match='num_levels'):
+        LaGSFineStreamLayer(grid=SMALL_GRID_SPEC, embed_dims=C, num_heads=4, sca_cfg=dict(num_levels=3))
+
+
+def test_cotr_voxel_layer_shares_embed_dims_and_levels_with_its_cross_attention():
+    sca_cfg = dict(num_points=2)
+    layer = LaGSCOTRVoxelLayer(embed_dims=C, num_heads=4, num_levels=2, dropout=0.2, sca_cfg=sca_cfg)
+    assert layer.cross_attn.num_levels == 2 and layer.cross_attn.attn.embed_dims == C
+    assert layer.cross_attn.attn.num_points == 2 and layer.cross_attn.attn.dropout.p == 0.2
+    with pytest.raises(ValueError, match='embed_dims'):
+        LaGSCOTRVoxelLayer(embed_dims=C, num_heads=4, sca_cfg=dict(embed_dims=16))

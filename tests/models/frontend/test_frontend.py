@@ -10,6 +10,8 @@ import lags  # noqa: F401  (registration)
 
 from ._demo import aug_matrix, load_demo, load_images, load_lidar_xyz, sparse_depth
 
+PAPER_RANGE = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
+
 
 class FrontEnd(nn.Module):
     """backbone -> neck (one stride-16 level) -> LSS lifting -> voxel pyramid, built from configs."""
@@ -64,7 +66,7 @@ def test_gradients_reach_backbone_depth_head_and_voxel_backbone(nuscenes_demo_di
             type='LSSViewTransformer',
             in_channels=16,
             depth_head=dict(type='LaGSDepthHead', mid_channels=16, context_channels=8, num_blocks=1),
-            voxel_size=(0.8, 0.8, 0.8),
+            grid=dict(range=PAPER_RANGE, voxel_size=(0.8, 0.8, 0.8)),
         ),
         voxel_backbone=dict(type='VoxelFPN', in_channels=8, channels=(4, 8, 8)),
     )
@@ -103,7 +105,7 @@ def test_paper_config_on_six_real_images_320x800(nuscenes_demo_dir):
     model = FrontEnd(
         backbone=dict(type='VoVNetV2', depth=99, out_indices=(2, 3)),
         neck=dict(type='LaGSCPFPN', in_channels=[768, 1024], out_channels=256, num_outs=1),
-        view_transformer=dict(type='LSSViewTransformer'),
+        view_transformer=dict(type='LSSViewTransformer', grid=dict(range=PAPER_RANGE, voxel_size=(0.4,) * 3)),
         voxel_backbone=dict(type='VoxelFPN'),
     ).eval()
     with torch.no_grad():

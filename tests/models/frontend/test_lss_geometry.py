@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from lags.models.view_transformers import LSSViewTransformer
+from lags.structures import GridSpec
 
 from ._demo import ORIG_HW, aug_matrix, back_project, load_demo
 
@@ -15,12 +16,13 @@ VOXEL = 0.4
 GRID_SHAPE = np.array([200, 200, 16])
 STRIDE = 16
 BIN_CENTRES = 1.0 + (np.arange(92) + 0.5) * 44.0 / 92  # uniform 92 bins over [1, 45] m, by hand
+PAPER_GRID = GridSpec((-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), (VOXEL,) * 3)
 
 
 @pytest.fixture(scope='module')
 def vt() -> LSSViewTransformer:
     head = dict(type='LaGSDepthHead', mid_channels=4, context_channels=4, num_blocks=0)
-    return LSSViewTransformer(in_channels=4, depth_head=head, with_loss=False)
+    return LSSViewTransformer(grid=PAPER_GRID, in_channels=4, depth_head=head, with_loss=False)
 
 
 @pytest.fixture(scope='module')
@@ -195,8 +197,8 @@ def test_points_outside_grid_are_dropped_not_clamped(vt, demo, plain):
 
 def test_ego_frame_and_frame_augmentation(demo):
     head = dict(type='LaGSDepthHead', mid_channels=4, context_channels=4, num_blocks=0)
-    vt_ego = LSSViewTransformer(in_channels=4, depth_head=head, with_loss=False, frame='ego')
-    vt_lidar = LSSViewTransformer(in_channels=4, depth_head=head, with_loss=False)
+    vt_ego = LSSViewTransformer(grid=PAPER_GRID, in_channels=4, depth_head=head, with_loss=False, frame='ego')
+    vt_lidar = LSSViewTransformer(grid=PAPER_GRID, in_channels=4, depth_head=head, with_loss=False)
     feat_hw = (4, 6)
     cam2img = torch.from_numpy(demo['cam2img'])[None]
     pts_ego = vt_ego.get_geometry(feat_hw, cam2img=cam2img, cam2ego=torch.from_numpy(demo['cam2ego'])[None])

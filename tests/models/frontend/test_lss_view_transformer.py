@@ -7,7 +7,10 @@ import torch
 from mmdet3d.registry import MODELS
 
 import lags  # noqa: F401  (registration)
+from lags.structures import GridSpec
 
+SMALL_GRID = GridSpec((-8.0, -8.0, -2.0, 8.0, 8.0, 2.0), (1.0, 1.0, 1.0))
+PAPER_GRID = GridSpec((-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), (0.4, 0.4, 0.4))
 SMALL_HEAD = dict(type='LaGSDepthHead', mid_channels=8, context_channels=3, num_blocks=1)
 
 
@@ -33,9 +36,7 @@ def _vt(**kwargs):
         type='LSSViewTransformer',
         in_channels=6,
         depth_head=SMALL_HEAD,
-        grid_min=(-8.0, -8.0, -2.0),
-        grid_max=(8.0, 8.0, 2.0),
-        voxel_size=(1.0, 1.0, 1.0),
+        grid=SMALL_GRID,
         depth_min=1.0,
         depth_max=7.0,
         num_bins=6,
@@ -66,7 +67,7 @@ def test_forward_shapes_and_mass_conservation():
 
 def test_plan_reuse_and_grid_dropping():
     torch.manual_seed(1)
-    vt = _vt(grid_max=(8.0, 8.0, 2.0), depth_max=13.0, num_bins=12)  # far bins leave the grid
+    vt = _vt(depth_max=13.0, num_bins=12)  # far bins leave the 16 x 16 x 4 m grid
     cam2img, lidar2cam = _pinhole_rig()
     feats = torch.randn(1, 2, 6, 4, 8)
     vt.eval()
@@ -119,9 +120,9 @@ def test_loss_wiring_uses_the_transformer_bins():
 @pytest.mark.parametrize(
     'kwargs, match',
     [
-        (dict(depth_head=dict(SMALL_HEAD, num_bins=5)), 'depth_head.num_bins'),
-        (dict(loss_depth=dict(type='LaGSDepthLoss', depth_max=40.0)), 'loss_depth.depth_max'),
-        (dict(voxel_size=(0.3, 1.0, 1.0)), 'not a whole number'),
+        (dict(depth_head=dict(SMALL_HEAD, num_bins=5)), 'LaGSDepthHead: num_bins=5 .* conflicts'),
+        (dict(loss_depth=dict(type='LaGSDepthLoss', depth_max=40.0)), 'LaGSDepthLoss: depth_max=40.0 .*'),
+        (dict(grid=dict(range=SMALL_GRID.range, voxel_size=(0.3, 1.0, 1.0))), 'not a whole, positive number'),
         (dict(depth_min=0.0), 'depth_min'),
         (dict(frame='global'), 'frame'),
         (dict(pool_impl='bev_pool_v2'), 'pool_impl'),
@@ -134,11 +135,27 @@ def test_bad_config_raises(kwargs, match):
 
 
 def test_paper_defaults():
-    vt = MODELS.build(dict(type='LSSViewTransformer'))
-    assert vt.grid_shape == (200, 200, 16) and vt.num_bins == 92 and vt.downsample == 16
+    vt = MODELS.build(dict(type='LSSViewTransformer', grid=PAPER_GRID.to_dict()))
+    assert vt.grid == PAPER_GRID and vt.grid.shape == (200, 200, 16)
+    assert vt.num_bins == 92 and vt.downsample == 16
     assert vt.out_channels == 256 and vt.frame == 'lidar'
     assert vt.loss_depth.loss_weight == 1.0
     assert float(vt.depth_centres[0]) == pytest.approx(1.0 + 22.0 / 92)
+
+
+def test_the_grid_defines_the_volume_and_is_required():
+    half = GridSpec((0.0, -8.0, -2.0, 8.0, 8.0, 2.0), (1.0, 1.0, 1.0))  # only x >= 0
+    vt = _vt(grid=half.to_dict())
+    assert vt.grid == half
+    cam2img, lidar2cam = _pinhole_rig()
+    volume, _ = vt(torch.randn(1, 2, 6, 4, 8), cam2img=cam2img, lidar2cam=lidar2cam)
+    assert volume.shape == (1, 3, 8, 16, 4)
+    plan = vt.build_plan((4, 8), cam2img=cam2img, lidar2cam=lidar2cam)
+    # Camera 0 looks along +x: all its 6 * 4 * 8 points are inside; camera 1 (+y) loses x < 0.
+    cam = plan.point_index // (6 * 4 * 8)
+    assert int((cam == 0).sum()) == 6 * 4 * 8 and 0 < int((cam == 1).sum()) < 6 * 4 * 8
+    with pytest.raises(TypeError, match='grid'):
+        MODELS.build(dict(type='LSSViewTransformer', in_channels=6, depth_head=SMALL_HEAD))
 
 
 def test_missing_or_bad_camera_inputs_raise():

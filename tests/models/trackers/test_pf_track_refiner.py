@@ -7,8 +7,11 @@ import torch
 from mmdet3d.registry import MODELS
 
 from lags.models.trackers import LaGSRuntimeTracker, LaGSTrackInstances
+from lags.structures import GridSpec
 
 from ._helpers import EMBED, LO, NUM_CLASSES, OCC_RANGE, SIZE
+
+GRID = GridSpec(OCC_RANGE, (0.4, 0.4, 0.4))
 
 Q, H, F = 5, 3, 8
 
@@ -22,7 +25,7 @@ def _refiner(**kw):
         num_history=H,
         num_future=F,
         num_classes=NUM_CLASSES,
-        occ_range=OCC_RANGE,
+        grid=GRID,
         pos_num_feats=4,
         dropout=0.0,
     )
@@ -95,6 +98,21 @@ def test_memory_is_read_only_where_valid():
     assert not torch.allclose(diff.query[2], base.query[2])
 
 
+def test_grid_is_required_and_normalises_the_refined_reference_points():
+    with pytest.raises(TypeError, match='grid'):
+        MODELS.build(dict(type='PFTrackRefiner', embed_dims=EMBED, num_heads=2))
+    model = _refiner()
+    assert model.grid == GRID
+    with torch.no_grad():
+        out = model(_instances())
+    # ref_points = (centre - min) / (max - min) with the range taken in float32 (as the float32
+    # model's buffers held it) and cast to the boxes' float64.
+    lo32 = torch.tensor(GRID.min, dtype=torch.float32)
+    size32 = torch.tensor(GRID.max, dtype=torch.float32) - lo32
+    expected = (out.boxes[:, :3] - lo32.double()) / size32.double()
+    assert torch.equal(out.ref_points, expected)
+
+
 def test_switched_off_returns_its_input():
     model = _refiner(enabled=False)
     assert len(list(model.parameters())) == 0
@@ -140,7 +158,7 @@ def test_size_mismatch_and_empty_input():
 
 def test_future_reasoning_moves_a_missed_track_by_the_predicted_step():
     model = _refiner()
-    tracker = LaGSRuntimeTracker(occ_range=OCC_RANGE, birth_score_thr=0.0)
+    tracker = LaGSRuntimeTracker(grid=GRID, birth_score_thr=0.0)
     eye = torch.eye(4, dtype=torch.float64)
     tracker.propagate(eye, 0.0, sequence_start=True)
     with torch.no_grad():
@@ -167,7 +185,7 @@ def test_future_reasoning_moves_a_missed_track_by_the_predicted_step():
 @pytest.mark.full_size
 def test_paper_size_refiner_runs():
     torch.manual_seed(0)
-    model = MODELS.build(dict(type='PFTrackRefiner')).eval()  # C 256, H 3, F 8, 2 + 2 layers
+    model = MODELS.build(dict(type='PFTrackRefiner', grid=GRID)).eval()  # C 256, H 3, F 8, 2 + 2 layers
     num = 500 + 20  # detection queries plus some tracks
     boxes = torch.cat([torch.randn(num, 3) * 10, torch.rand(num, 3) + 1, torch.randn(num, 3)], 1)
     inst = LaGSTrackInstances.from_detections(

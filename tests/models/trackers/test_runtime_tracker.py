@@ -7,14 +7,17 @@ import torch
 from mmdet3d.registry import MODELS
 
 from lags.models.trackers import LaGSRuntimeTracker, LaGSTrackInstances, transform_points
+from lags.structures import GridSpec
 
 from ._helpers import LO, OCC_RANGE, SIZE, detections, pose, redetect
+
+GRID = GridSpec(OCC_RANGE, (0.4, 0.4, 0.4))
 
 EYE = torch.eye(4, dtype=torch.float64)
 
 
 def _tracker(**kw) -> LaGSRuntimeTracker:
-    return MODELS.build(dict(type='LaGSRuntimeTracker', occ_range=OCC_RANGE, **kw))
+    return MODELS.build(dict(type='LaGSRuntimeTracker', grid=GRID, **kw))
 
 
 def _frame(tracks, track_centres, track_scores, dets):
@@ -195,6 +198,25 @@ def test_protocol_errors_are_explained():
     with pytest.raises(ValueError, match='new detections must have id'):
         tr.update(LaGSTrackInstances.cat([tracks, tracks]))
     with pytest.raises(ValueError, match='max_missed_frames'):
-        LaGSRuntimeTracker(max_missed_frames=-1)
+        LaGSRuntimeTracker(grid=GRID, max_missed_frames=-1)
     with pytest.raises(ValueError, match='birth_score_thr'):
-        LaGSRuntimeTracker(birth_score_thr=1.5)
+        LaGSRuntimeTracker(grid=GRID, birth_score_thr=1.5)
+    with pytest.raises(TypeError, match='grid'):
+        LaGSRuntimeTracker(birth_score_thr=0.5)
+
+
+def test_reference_points_are_normalised_over_the_grid_in_the_track_dtype():
+    # A small off-centre grid: x in [0, 8], y in [-2, 2], z in [0, 1] m. A track moved by 4 m/s for
+    # 0.5 s to (6, 1, 0.5) m has reference point ((6 - 0) / 8, (1 + 2) / 4, 0.5 / 1) = (0.75, 0.75, 0.5).
+    grid = dict(range=(0.0, -2.0, 0.0, 8.0, 2.0, 1.0), voxel_size=(0.5, 0.5, 0.5))
+    tr = MODELS.build(dict(type='LaGSRuntimeTracker', grid=grid))
+    assert tr.grid == GridSpec(**grid)
+    tr.propagate(EYE, 0.0, sequence_start=True)
+    det = detections([[4.0, 1.0, 0.5]], [0.9], velocities=[[4.0, 0.0]])
+    # (4, 1, 0.5) m on this grid: ((4 - 0) / 8, (1 + 2) / 4, 0.5 / 1).
+    tr.update(det.replace(ref_points=torch.tensor([[0.5, 0.75, 0.5]], dtype=torch.float64)))
+    tracks = tr.propagate(EYE, 0.5)
+    torch.testing.assert_close(tracks.boxes[0, :3], torch.tensor([6.0, 1.0, 0.5], dtype=torch.float64))
+    torch.testing.assert_close(
+        tracks.ref_points[0], torch.tensor([0.75, 0.75, 0.5], dtype=torch.float64), rtol=0, atol=1e-15
+    )

@@ -22,7 +22,7 @@ def test_from_detections_defaults_and_scores():
         4,
         6,
     )
-    assert inst.ids.tolist() == [-1, -1, -1] and inst.gt_index.tolist() == [-1, -1, -1]
+    assert inst.ids.tolist() == [-1, -1, -1] and inst.gt_ids.tolist() == [0, 0, 0]
     assert inst.age.tolist() == [0, 0, 0] and inst.misses.tolist() == [0, 0, 0]
     assert not inst.hist_valid.any() and not inst.future_valid.any()
     assert inst.hist_query.shape == (3, 4, 5) and inst.hist_boxes.shape == (3, 4, 9)

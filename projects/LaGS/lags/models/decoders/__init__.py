@@ -1,4 +1,5 @@
 from .deformable_attention_3d import LaGSDeformableAttention3D
+from .panoptic_fusion_head import LaGSPanopticFusionHead
 from .panoptic_merge import merge_panoptic
 from .petr_position_embedding import LaGSPETRPositionEmbedding3D
 from .positional_encoding import sine_encoding
@@ -8,6 +9,7 @@ from .track_occ_decoder_layer import TrackOccDecoderLayer
 __all__ = [
     'LaGSDeformableAttention3D',
     'LaGSPETRPositionEmbedding3D',
+    'LaGSPanopticFusionHead',
     'TrackOccDecoder',
     'TrackOccDecoderLayer',
     'merge_panoptic',

@@ -1,16 +1,17 @@
-"""Panoptic mask decoder of LaGS (stage 14), its losses (via the criterion) and inference merge (18).
+"""Panoptic mask decoder of LaGS (stage 14) and its losses (via the criterion).
 
 A PETR-style query transformer (as in PF-Track) with two query streams: detection (thing) queries,
 to which propagated track queries are simply prepended, and semantic (stuff) queries. After every
 layer, shared heads predict class logits, a mask embedding (mask logit of a voxel = embedding . V(x),
 MaskFormer style) and, for detection queries, a box; the box centre refines the reference point of
-the next layer (detached, as in Deformable DETR's iterative refinement).
+the next layer (detached, as in Deformable DETR's iterative refinement). The inference merge
+(stage 18) is :class:`LaGSPanopticFusionHead`.
 """
 
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from mmdet.models.layers import MLP, inverse_sigmoid
@@ -18,8 +19,9 @@ from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule, bias_init_with_prob
 from torch import Tensor, nn
 
-from ..task_modules.box_coder_3d import BOX_CODE_SIZE, decode_boxes_3d
-from .panoptic_merge import merge_panoptic
+from ...structures import GridSpec, PanopticClasses
+from ..task_modules.box_coder_3d import BOX_CODE_SIZE
+from ..utils import inject_shared
 from .positional_encoding import sine_encoding
 
 
@@ -39,19 +41,19 @@ class TrackOccDecoder(BaseModule):
         num_feature_levels: image feature levels the forward receives (a learned level embedding each).
         thing_classes / stuff_classes / free_label: dataset classes of the instance / semantic logits
             and of free (nuScenes defaults).
-        occ_range: (x_min, y_min, z_min, x_max, y_max, z_max) metres of the grid V covers.
+        grid: the voxel grid V covers (GridSpec or its config dict; the detector fills it in).
         pos_num_feats: sine-encoding channels per axis of query / Gaussian positions.
         mask_head_layers: MLP depth of the mask-embedding heads.
         position_embedding: config of the image 3D position embedding; ``embed_dims`` is filled in and
-            ``position_range`` defaults to ``occ_range``.
-        criterion: config of the matching + losses (``LaGSPanopticCriterion``); the class lists are
-            filled in from this decoder.
-        score_thr / mask_thr / stuff_mask_thr: inference merge thresholds (0.2 / 0.5 / 0.5).
-        predict_chunk_voxels: voxels merged at a time in :meth:`predict` (bounds its memory).
+            ``position_range`` defaults to the grid's range.
+        criterion: config of the matching + losses (``LaGSPanopticCriterion``, the paper's weights in
+            ``configs/_base_/models/lags_v99.py``); the class lists are filled in from this decoder.
     """
 
     def __init__(
         self,
+        grid: GridSpec | Mapping,
+        criterion: dict,
         num_instance_queries: int = 500,
         num_semantic_queries: int = 100,
         num_layers: int = 4,
@@ -67,20 +69,13 @@ class TrackOccDecoder(BaseModule):
         thing_classes: Sequence[int] = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10),
         stuff_classes: Sequence[int] = (0, 11, 12, 13, 14, 15, 16),
         free_label: int = 17,
-        occ_range: Sequence[float] = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4),
         pos_num_feats: int = 128,
         mask_head_layers: int = 3,
         position_embedding: dict | None = None,
-        criterion: dict | None = None,
-        score_thr: float = 0.2,
-        mask_thr: float = 0.5,
-        stuff_mask_thr: float = 0.5,
-        predict_chunk_voxels: int = 65536,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
-        if len(occ_range) != 6 or any(occ_range[i + 3] <= occ_range[i] for i in range(3)):
-            raise ValueError(f'occ_range must be (x_min, y_min, z_min, x_max, y_max, z_max), got {occ_range}')
+        self.grid = GridSpec.coerce(grid)
         if num_layers < 1 or num_instance_queries < 0 or num_semantic_queries < 1:
             raise ValueError(
                 f'need num_layers >= 1 (got {num_layers}), num_instance_queries >= 0 (got '
@@ -92,20 +87,7 @@ class TrackOccDecoder(BaseModule):
         self.embed_dims = embed_dims
         self.with_gaussian_attn = with_gaussian_attn
         self.num_feature_levels = num_feature_levels
-        self.thing_classes = tuple(int(c) for c in thing_classes)
-        self.stuff_classes = tuple(int(c) for c in stuff_classes)
-        self.free_label = free_label
-        self.occ_range = tuple(float(v) for v in occ_range)
-        self.score_thr, self.mask_thr, self.stuff_mask_thr = score_thr, mask_thr, stuff_mask_thr
-        if predict_chunk_voxels < 1:
-            raise ValueError(f'predict_chunk_voxels must be positive, got {predict_chunk_voxels}')
-        self.predict_chunk_voxels = predict_chunk_voxels
-        self.register_buffer('range_min', torch.tensor(occ_range[:3], dtype=torch.float32), persistent=False)
-        self.register_buffer(
-            'range_size',
-            torch.tensor(occ_range[3:], dtype=torch.float32) - torch.tensor(occ_range[:3]),
-            persistent=False,
-        )
+        self.classes = PanopticClasses.of(thing_classes, stuff_classes, free_label)
 
         # Learned queries: content + reference point (stored as logits, sigmoid -> [0, 1] grid coords).
         self.inst_content = nn.Embedding(num_instance_queries, embed_dims)
@@ -115,10 +97,12 @@ class TrackOccDecoder(BaseModule):
         self.pos_mlp = MLP(3 * pos_num_feats, embed_dims, embed_dims, 2)
         self.pos_num_feats = pos_num_feats
         self.level_embed = nn.Embedding(num_feature_levels, embed_dims)
-        pe_cfg = dict(type='LaGSPETRPositionEmbedding3D', position_range=self.occ_range)
-        pe_cfg.update(copy.deepcopy(position_embedding or {}))
-        pe_cfg['embed_dims'] = embed_dims
-        self.img_position_embedding = MODELS.build(pe_cfg)
+        # PETR's depth range is its own setting; it covers the grid unless the config says otherwise.
+        pe_cfg = copy.deepcopy(dict(position_embedding or {}))
+        pe_cfg.setdefault('position_range', self.grid.range)
+        self.img_position_embedding = MODELS.build(
+            inject_shared(pe_cfg, 'LaGSPETRPositionEmbedding3D', embed_dims=embed_dims)
+        )
 
         layer_cfg = dict(
             type='TrackOccDecoderLayer',
@@ -138,18 +122,36 @@ class TrackOccDecoder(BaseModule):
         )
 
         # Heads, shared by all layers (Mask2Former style).
-        self.inst_cls_head = nn.Linear(embed_dims, len(self.thing_classes))
-        self.sem_cls_head = nn.Linear(embed_dims, len(self.stuff_classes))
+        self.inst_cls_head = nn.Linear(embed_dims, self.classes.num_thing)
+        self.sem_cls_head = nn.Linear(embed_dims, self.classes.num_stuff)
         self.inst_mask_head = MLP(embed_dims, embed_dims, embed_dims, mask_head_layers)
         self.sem_mask_head = MLP(embed_dims, embed_dims, embed_dims, mask_head_layers)
         self.box_head = MLP(embed_dims, embed_dims, BOX_CODE_SIZE, 3)
 
-        crit_cfg = dict(type='LaGSPanopticCriterion')
-        crit_cfg.update(copy.deepcopy(criterion or {}))
-        crit_cfg.update(
-            thing_classes=self.thing_classes, stuff_classes=self.stuff_classes, free_label=free_label
+        self.criterion = MODELS.build(
+            inject_shared(
+                criterion,
+                'LaGSPanopticCriterion',
+                thing_classes=self.classes.thing,
+                stuff_classes=self.classes.stuff,
+                free_label=self.classes.free,
+            )
         )
-        self.criterion = MODELS.build(crit_cfg)
+
+    @property
+    def thing_classes(self) -> tuple[int, ...]:
+        """Dataset class of each instance logit."""
+        return self.classes.thing
+
+    @property
+    def stuff_classes(self) -> tuple[int, ...]:
+        """Dataset class of each semantic logit."""
+        return self.classes.stuff
+
+    @property
+    def free_label(self) -> int:
+        """The free class (no logit: no mask fires)."""
+        return self.classes.free
 
     def init_weights(self) -> None:
         super().init_weights()
@@ -191,7 +193,7 @@ class TrackOccDecoder(BaseModule):
     def _predict_heads(self, inst: Tensor, inst_ref: Tensor, sem: Tensor) -> dict:
         raw = self.box_head(inst)
         centre01 = (raw[..., :3] + inverse_sigmoid(inst_ref)).sigmoid()
-        centre = self.range_min + centre01 * self.range_size
+        centre = self.grid.min_tensor(centre01.device) + centre01 * self.grid.size_tensor(centre01.device)
         return dict(
             inst_cls_logits=self.inst_cls_head(inst),
             inst_mask_embed=self.inst_mask_head(inst),
@@ -221,9 +223,10 @@ class TrackOccDecoder(BaseModule):
         """Decodes the queries.
 
         Args:
-            volume: (B, C, X, Y, Z) final voxel features V over ``occ_range``.
+            volume: (B, C, X, Y, Z) final voxel features V over the grid.
             img_feats: per level (B, N, C, H, W) image features.
-            lidar2img: (B, N, 4, 4) ego/LiDAR -> augmented-image pixels (u*d, v*d, d, 1).
+            lidar2img: (B, N, 4, 4) grid-frame points -> augmented-image pixels (u*d, v*d, d, 1)
+                (the data's ``grid2img``).
             img_shape: (H_img, W_img) padded image size in pixels.
             gauss_feats: (B, G, C) coarse Gaussian features; gauss_means (B, G, 3) metres. Required
                 iff ``with_gaussian_attn``.
@@ -255,7 +258,7 @@ class TrackOccDecoder(BaseModule):
                     f'gauss_feats {tuple(gauss_feats.shape)} and gauss_means {tuple(gauss_means.shape)} '
                     'must be (B, G, C) and (B, G, 3)'
                 )
-            gauss_pos = self._pos(((gauss_means.float() - self.range_min) / self.range_size).clamp(0.0, 1.0))
+            gauss_pos = self._pos(self.grid.normalise(gauss_means.float()).clamp(0.0, 1.0))
 
         inst = self.inst_content.weight[None].expand(bsz, -1, -1)
         inst_ref = self.inst_ref.weight.sigmoid()[None].expand(bsz, -1, -1)
@@ -289,21 +292,26 @@ class TrackOccDecoder(BaseModule):
             inst_ref = pred['inst_centre01'].detach()
         return dict(layers=layers, inst_queries=inst, inst_ref_points=inst_ref, num_track_queries=num_track)
 
-    # ------------------------------------------------------------------ training / inference
+    # ------------------------------------------------------------------ training
     def loss(
         self,
         outputs: dict,
         volume: Tensor,
-        batch_gt: list[dict],
+        batch_data_samples: Sequence,
         track_gt_ids: list[Tensor] | None = None,
-        return_assignment: bool = False,
-    ) -> dict[str, Tensor] | tuple[dict[str, Tensor], list[Tensor]]:
+    ):
         """Deep-supervised losses of all layers (see ``LaGSPanopticCriterion``).
 
-        ``track_gt_ids``: per sample (Q_t,) the GT instance id each prepended track query keeps
-        (<= 0: a negative), for the ``num_track_queries`` of ``outputs``. ``return_assignment``: also
-        return per sample the (Q,) GT instance id the last layer matched to each detection query
-        (0 = background), which clip training carries to the next frame.
+        Args:
+            outputs: the forward's result.
+            volume: (B, C, X, Y, Z) the V the forward saw.
+            batch_data_samples: B ``Det3DDataSample`` with the panoptic GT in the grid frame
+                (``LaGSLoadOccPanopticGT``, ``LaGSGridFrame``, ``LaGSPackOccInputs``).
+            track_gt_ids: per sample (Q_t,) the GT instance id each prepended track query keeps
+                (``NO_GT``: a negative), for the ``num_track_queries`` of ``outputs``.
+
+        Returns:
+            ``LaGSCriterionResult``: the losses and the last layer's assignment.
         """
         if track_gt_ids is not None:
             n_t = outputs['num_track_queries']
@@ -313,86 +321,4 @@ class TrackOccDecoder(BaseModule):
                     f'track_gt_ids must be {volume.shape[0]} tensors of shape ({n_t},) '
                     f'(one id per track query), got {[tuple(t.shape) for t in track_gt_ids]}'
                 )
-        return self.criterion(outputs['layers'], volume, batch_gt, track_gt_ids, return_assignment)
-
-    @torch.no_grad()
-    def predict(
-        self,
-        outputs: dict,
-        volume: Tensor,
-        inst_ids: list[Tensor] | None = None,
-        inst_probs: list[Tensor] | None = None,
-    ) -> list[dict]:
-        """Panoptic voxel labels from the last layer.
-
-        Args:
-            outputs: the forward's result.
-            volume: (B, C, X, Y, Z) the V the forward saw.
-            inst_ids: optional per sample (Q,) positive ids of the detection queries (track ids);
-                default query index + 1.
-            inst_probs: optional per sample (Q, K_t) class probabilities replacing the decoder's
-                (tracking: the refined scores of the reported tracks, 0 for every other query).
-
-        Returns:
-            per sample: ``pano_sem`` (X, Y, Z) long, ``pano_inst`` (X, Y, Z) long (0 = none), and for
-            the detection queries that passed ``score_thr``: ``inst_query_idx`` (K,), ``inst_scores``
-            (K,), ``inst_labels`` (K,) dataset classes, ``inst_boxes`` (K, 9) metric boxes.
-        """
-        last = outputs['layers'][-1]
-        thing_lut = torch.as_tensor(self.thing_classes, device=volume.device)
-        results = []
-        for b in range(volume.shape[0]):
-            if inst_probs is None:
-                probs_b = last['inst_cls_logits'][b].float().sigmoid()
-            else:
-                probs_b = inst_probs[b].float()
-                if probs_b.shape != last['inst_cls_logits'][b].shape:
-                    raise ValueError(
-                        f'inst_probs[{b}] has shape {tuple(probs_b.shape)}, the decoder has '
-                        f'{tuple(last["inst_cls_logits"][b].shape)} instance logits'
-                    )
-            sem_probs = last['sem_cls_logits'][b].float().sigmoid()
-            ids = (
-                inst_ids[b]
-                if inst_ids is not None
-                else torch.arange(1, len(probs_b) + 1, device=volume.device)
-            )
-            # Masks only for queries that can survive the score threshold: 500 x 640k voxels would not fit.
-            keep_i = (probs_b.max(1).values >= self.score_thr).nonzero().squeeze(1)
-            keep_s = (sem_probs.max(1).values >= self.score_thr).nonzero().squeeze(1)
-            # The merge is independent per voxel: run it on chunks of voxels so that memory stays
-            # O(kept queries x chunk) (an untrained model can keep all 500 queries x 640k voxels).
-            vol = volume[b].flatten(1)  # [C, X*Y*Z]
-            inst_embed = last['inst_mask_embed'][b, keep_i]
-            sem_embed = last['sem_mask_embed'][b, keep_s]
-            pano_sem = torch.empty(vol.shape[1], dtype=torch.long, device=vol.device)
-            pano_inst = torch.empty_like(pano_sem)
-            for start in range(0, vol.shape[1], self.predict_chunk_voxels):
-                chunk = vol[:, start : start + self.predict_chunk_voxels]
-                sl = slice(start, start + chunk.shape[1])
-                pano_sem[sl], pano_inst[sl] = merge_panoptic(
-                    probs_b[keep_i],
-                    (inst_embed @ chunk).float().sigmoid(),
-                    sem_probs[keep_s],
-                    (sem_embed @ chunk).float().sigmoid(),
-                    self.thing_classes,
-                    self.stuff_classes,
-                    self.free_label,
-                    score_thr=self.score_thr,
-                    mask_thr=self.mask_thr,
-                    stuff_mask_thr=self.stuff_mask_thr,
-                    inst_ids=ids[keep_i],
-                )
-            pano_sem, pano_inst = pano_sem.view(volume.shape[2:]), pano_inst.view(volume.shape[2:])
-            scores, labels = probs_b[keep_i].max(1)
-            results.append(
-                dict(
-                    pano_sem=pano_sem,
-                    pano_inst=pano_inst,
-                    inst_query_idx=keep_i,
-                    inst_scores=scores,
-                    inst_labels=thing_lut[labels],
-                    inst_boxes=decode_boxes_3d(last['inst_boxes'][b, keep_i].float()),
-                )
-            )
-        return results
+        return self.criterion(outputs['layers'], volume, batch_data_samples, track_gt_ids)

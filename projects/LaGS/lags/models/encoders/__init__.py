@@ -1,4 +1,5 @@
 from .cotr_encoder import COTREncoder
+from .encoder_output import EncoderOutput, Gaussians
 from .gaussian_decoding_head import GaussianDecodingHead
 from .gaussian_splatter import GaussianSplatter
 from .latent_gaussian_encoder import GaussianEncoder, LatentGaussianEncoder
@@ -7,9 +8,11 @@ from .voxel_unet_merge import VoxelUNetMerge
 
 __all__ = [
     'COTREncoder',
+    'EncoderOutput',
     'GaussianDecodingHead',
     'GaussianEncoder',
     'GaussianSplatter',
+    'Gaussians',
     'LatentGaussianEncoder',
     'VoxelToGaussianSampler',
     'VoxelUNetMerge',

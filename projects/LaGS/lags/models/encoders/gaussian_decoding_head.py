@@ -1,6 +1,6 @@
 """Gaussian decoding (stage 11): latent point features -> Gaussian parameters."""
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from mmdet.models.layers import inverse_sigmoid
@@ -8,7 +8,7 @@ from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor, nn
 
-from ..layers.defaults import OCC3D_RANGE
+from ...structures import GridSpec
 
 
 @MODELS.register_module()
@@ -25,30 +25,27 @@ class GaussianDecodingHead(BaseModule):
       ``1 - occupancy``, see :class:`GaussianSemanticLoss`).
 
     Args:
+        grid (GridSpec | Mapping): the voxel grid whose range bounds the centres.
         embed_dims (int): C of the query.
         feat_channels (int): channels of e_i (paper: 256).
         num_sem_classes (int): semantic logits per Gaussian (nuScenes: 17 non-free classes).
         scale_range (Sequence[float]): (s_min, s_max) metres (paper: fine 0.1-1.5, coarse 1.0-3.0).
-        occ_range (Sequence[float]): grid range in metres.
     """
 
     def __init__(
         self,
+        grid: GridSpec | Mapping,
         embed_dims: int = 256,
         feat_channels: int = 256,
         num_sem_classes: int = 17,
         scale_range: Sequence[float] = (0.1, 1.5),
-        occ_range: Sequence[float] = OCC3D_RANGE,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
         if len(scale_range) != 2 or not 0 < scale_range[0] < scale_range[1]:
             raise ValueError(f'scale_range must be (s_min, s_max) with 0 < s_min < s_max, got {scale_range}')
         self.scale_range = (float(scale_range[0]), float(scale_range[1]))
-        self.register_buffer('range_min', torch.tensor(occ_range[:3], dtype=torch.float32), persistent=False)
-        self.register_buffer(
-            'range_size', torch.tensor(occ_range[3:], dtype=torch.float32) - self.range_min, persistent=False
-        )
+        self.grid = GridSpec.coerce(grid)
         self.norm = nn.LayerNorm(embed_dims)
         self.offset = nn.Linear(embed_dims, 3)
         self.scale = nn.Linear(embed_dims, 3)
@@ -74,7 +71,9 @@ class GaussianDecodingHead(BaseModule):
             ``semantic_logits`` (B, G, num_sem_classes).
         """
         x = self.norm(query)
-        lo, size = self.range_min.to(coords), self.range_size.to(coords)
+        # The range in float32, then cast to the dtype of ``coords`` (the float32 model's numbers).
+        lo = self.grid.min_tensor(coords.device, torch.float32).to(coords)
+        size = self.grid.size_tensor(coords.device, torch.float32).to(coords)
         c01 = ((coords - lo) / size).clamp(0.0, 1.0)
         means = lo + size * torch.sigmoid(self.offset(x).to(coords) + inverse_sigmoid(c01))
         s_min, s_max = self.scale_range

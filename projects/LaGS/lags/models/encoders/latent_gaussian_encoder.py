@@ -1,33 +1,24 @@
 """The latent Gaussian encoder (section III-C of the paper; stages 5-13 of the architecture)."""
 
+from __future__ import annotations
+
 import copy
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor, nn
 
-from ..layers.defaults import OCC3D_RANGE, OCC3D_VOXEL_SIZE
-from ._config_utils import with_defaults
+from ...structures import GridSpec
+from ..utils import inject_shared
+from .encoder_output import EncoderOutput, Gaussians
 
-# Paper final configuration (LaGS-2s): fine 8192 points from V0, coarse 512 from V2.
-PAPER_STREAMS = (
-    dict(
-        level=0,
-        in_channels=32,
-        num_points=8192,
-        scale_range=(0.1, 1.5),
-        layer=dict(type='LaGSFineStreamLayer'),
-    ),
-    dict(
-        level=2,
-        in_channels=96,
-        num_points=512,
-        scale_range=(1.0, 3.0),
-        layer=dict(type='LaGSCoarseStreamLayer'),
-    ),
-)
+#: Keys every stream config must give.
+STREAM_KEYS = ('level', 'in_channels', 'num_points', 'scale_range', 'layer')
+#: Keys a stream config may give besides those.
+OPTIONAL_STREAM_KEYS = ('sampler', 'head')
+#: Per-Gaussian outputs of every stream's GaussianDecodingHead, concatenated over the streams.
 GAUSSIAN_KEYS = ('means', 'scales', 'rotations', 'opacities', 'features', 'semantic_logits')
 
 
@@ -35,7 +26,7 @@ GAUSSIAN_KEYS = ('means', 'scales', 'rotations', 'opacities', 'features', 'seman
 class LatentGaussianEncoder(BaseModule):
     """Voxel pyramid -> latent Gaussian streams -> transformer -> Gaussians -> splat -> U-Net merge -> V.
 
-    Per stream s (config ``streams[s]``): :class:`VoxelToGaussianSampler` draws ``num_points``
+    Per stream s (``streams[name]``): :class:`VoxelToGaussianSampler` draws ``num_points``
     voxels of pyramid level ``level``, a linear layer lifts their features to C, and a Fourier
     embedding of their voxel centres is the positional term. Each of ``num_layers`` layers runs every
     stream's own layer (``layer`` config: :class:`LaGSFineStreamLayer` or
@@ -45,37 +36,38 @@ class LatentGaussianEncoder(BaseModule):
     ``[e_i, softmax(semantic_logits_i)]``, and :class:`VoxelUNetMerge` fuses the splatted features with
     the pyramid into V.
 
-    Ablations are config edits: ``streams`` with one entry (2048/4096/8192 points) or two ({512,
-    2048/4096/8192}), ``num_layers`` 1/2/4.
+    Ablations are config edits of one key: ``streams.fine.num_points=4096``; a single stream is
+    ``streams=dict(_delete_=True, fine=dict(...))`` (with ``decoder.with_gaussian_attn=False``, checked
+    when the detector is built); ``num_layers`` 1/2/4 (see ``configs/ablations/``).
 
     Args:
-        streams (Sequence[dict] | None): per stream: ``level`` (pyramid index), ``in_channels``,
-            ``num_points``, ``scale_range`` (s_min, s_max) m, ``layer`` (module config), optional
-            ``sampler`` (overrides of :class:`VoxelToGaussianSampler`, e.g. ``test_mode='topk'``) and
-            ``head`` (overrides of :class:`GaussianDecodingHead`).
-            None: the paper's two streams.
+        streams (Mapping[str, dict]): stream name -> config, in stream order (paper: ``fine``, 8192
+            points from V0, then ``coarse``, 512 points from V2). Per stream: ``level`` (pyramid
+            index), ``in_channels``, ``num_points``, ``scale_range`` (s_min, s_max) m, ``layer`` (module
+            config), optional ``sampler`` (overrides of :class:`VoxelToGaussianSampler`, e.g.
+            ``test_mode='topk'``) and ``head`` (overrides of :class:`GaussianDecodingHead`).
+        grid (GridSpec | dict): the voxel grid (the detector fills it in from ``model.grid``).
         num_layers (int): encoder depth (paper: 4).
         embed_dims (int): C (paper: 256).
         num_classes (int): semantic classes including free (nuScenes: 18).
         free_class (int | None): label of free space (nuScenes: 17); Gaussians only predict the
             others, free is 1 - occupancy. None: Gaussians predict all classes.
         img_levels (Sequence[int]): indices of the FPN levels passed to the layers (paper V99: (0,));
-            their count becomes the layers' ``num_levels`` unless a layer config sets it.
+            their count is the layers' ``num_levels``.
         use_smsa (bool): interleave :class:`SMSALayer` after every layer (only with > 1 stream).
         smsa (dict | None): :class:`SMSALayer` overrides.
         pos_embed (dict | None): :class:`LaGSFourierPositionalEncoding` overrides.
         splatter (dict | None): :class:`GaussianSplatter` overrides (e.g. ``cutoff``).
         merge (dict | None): :class:`VoxelUNetMerge` overrides.
         loss_semantic (dict | None): :class:`GaussianSemanticLoss` config; None: no auxiliary loss.
-        coarse_stream (int | None): stream whose refined features the decoder cross-attends to;
-            default: the last stream when there are several, none with a single stream.
-        occ_range (Sequence[float]): grid range in metres.
-        voxel_size (Sequence[float]): output voxel size in metres.
+        coarse_stream (str | None): name of the stream whose refined features the decoder
+            cross-attends to; default: the last stream when there are several, none with one stream.
     """
 
     def __init__(
         self,
-        streams: Sequence[dict] | None = None,
+        streams: Mapping[str, dict],
+        grid: GridSpec | Mapping,
         num_layers: int = 4,
         embed_dims: int = 256,
         num_classes: int = 18,
@@ -87,85 +79,102 @@ class LatentGaussianEncoder(BaseModule):
         splatter: dict | None = None,
         merge: dict | None = None,
         loss_semantic: dict | None = None,
-        coarse_stream: int | None = None,
-        occ_range: Sequence[float] = OCC3D_RANGE,
-        voxel_size: Sequence[float] = OCC3D_VOXEL_SIZE,
+        coarse_stream: str | None = None,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
-        streams = copy.deepcopy(list(PAPER_STREAMS if streams is None else streams))
-        if not streams:
-            raise ValueError('streams is empty: the encoder needs at least one stream')
+        if not isinstance(streams, Mapping) or not streams:
+            raise ValueError(
+                'streams must be a non-empty dict of stream name -> config '
+                '(e.g. dict(fine=..., coarse=...)), '
+                f'got {streams!r}'
+            )
+        streams = {str(name): copy.deepcopy(dict(st)) for name, st in streams.items()}
         if num_layers < 1:
             raise ValueError(f'num_layers must be >= 1, got {num_layers}')
         if free_class is not None and not 0 <= free_class < num_classes:
             raise ValueError(f'free_class={free_class} is not a class in [0, {num_classes})')
-        for s, st in enumerate(streams):
-            missing = {'level', 'in_channels', 'num_points', 'scale_range', 'layer'} - set(st)
-            if missing:
-                raise ValueError(f'streams[{s}] lacks {sorted(missing)}: got keys {sorted(st)}')
-        num_streams = len(streams)
-        self.stream_levels = tuple(int(st['level']) for st in streams)
+        for name, st in streams.items():
+            missing = set(STREAM_KEYS) - set(st)
+            unknown = set(st) - set(STREAM_KEYS) - set(OPTIONAL_STREAM_KEYS)
+            if missing or unknown:
+                raise ValueError(
+                    f'streams.{name}: missing {sorted(missing)}, unknown {sorted(unknown)} '
+                    f'(got keys {sorted(st)})'
+                )
+        self.grid = GridSpec.coerce(grid)
+        self.stream_names = tuple(streams)
+        stream_cfgs = list(streams.values())
+        num_streams = len(stream_cfgs)
+        self.stream_levels = tuple(int(st['level']) for st in stream_cfgs)
         self.img_levels = tuple(img_levels)
         self.num_classes = num_classes
         self.free_class = free_class
         self.embed_dims = embed_dims
         if coarse_stream is None and num_streams > 1:
-            coarse_stream = num_streams - 1
-        if coarse_stream is not None and not -num_streams <= coarse_stream < num_streams:
-            raise ValueError(f'coarse_stream={coarse_stream} is not a stream index for {num_streams} streams')
+            coarse_stream = self.stream_names[-1]
+        if coarse_stream is not None and coarse_stream not in self.stream_names:
+            raise ValueError(f'coarse_stream={coarse_stream!r} is not one of the streams {self.stream_names}')
         self.coarse_stream = coarse_stream
-        occ_range = tuple(float(v) for v in occ_range)
-        shared = dict(embed_dims=embed_dims, occ_range=occ_range)
+        grid = self.grid
         num_sem = num_classes - (free_class is not None)
 
         self.samplers = nn.ModuleList(
             MODELS.build(
-                with_defaults(
-                    st.get('sampler'), 'VoxelToGaussianSampler', num_points=st['num_points'], **shared
+                inject_shared(
+                    st.get('sampler'), 'VoxelToGaussianSampler', num_points=st['num_points'], grid=grid
                 )
             )
-            for st in streams
+            for st in stream_cfgs
         )
-        self.input_projs = nn.ModuleList(nn.Linear(st['in_channels'], embed_dims) for st in streams)
-        self.pos_embed = MODELS.build(with_defaults(pos_embed, 'LaGSFourierPositionalEncoding', **shared))
+        self.input_projs = nn.ModuleList(nn.Linear(st['in_channels'], embed_dims) for st in stream_cfgs)
+        self.pos_embed = MODELS.build(
+            inject_shared(pos_embed, 'LaGSFourierPositionalEncoding', embed_dims=embed_dims, grid=grid)
+        )
+        # Stream layers are swappable types: only the fine layer serialises points over the grid.
+        layer_shared = {'embed_dims': embed_dims, 'num_levels': len(self.img_levels), '?grid': grid}
         self.layers = nn.ModuleList(
-            nn.ModuleList(
-                MODELS.build(with_defaults(st['layer'], num_levels=len(self.img_levels), **shared))
-                for st in streams
-            )
+            nn.ModuleList(MODELS.build(inject_shared(st['layer'], **layer_shared)) for st in stream_cfgs)
             for _ in range(num_layers)
         )
         self.smsa = None
         if num_streams > 1 and use_smsa:
             self.smsa = nn.ModuleList(
-                MODELS.build(with_defaults(smsa, 'SMSALayer', num_streams=num_streams, **shared))
+                MODELS.build(
+                    inject_shared(
+                        smsa, 'SMSALayer', num_streams=num_streams, embed_dims=embed_dims, grid=grid
+                    )
+                )
                 for _ in range(num_layers)
             )
         self.heads = nn.ModuleList(
             MODELS.build(
-                with_defaults(
+                inject_shared(
                     st.get('head'),
                     'GaussianDecodingHead',
+                    embed_dims=embed_dims,
                     feat_channels=embed_dims,
                     num_sem_classes=num_sem,
                     scale_range=st['scale_range'],
-                    **shared,
+                    grid=grid,
                 )
             )
-            for st in streams
+            for st in stream_cfgs
         )
-        self.splatter = MODELS.build(
-            with_defaults(splatter, 'GaussianSplatter', occ_range=occ_range, voxel_size=voxel_size)
-        )
-        self.merge = MODELS.build(with_defaults(merge, 'VoxelUNetMerge', main_channels=embed_dims))
+        self.splatter = MODELS.build(inject_shared(splatter, 'GaussianSplatter', grid=grid))
+        self.merge = MODELS.build(inject_shared(merge, 'VoxelUNetMerge', main_channels=embed_dims))
         self.loss_semantic = None
         if loss_semantic is not None:
             self.loss_semantic = MODELS.build(
-                with_defaults(
+                inject_shared(
                     loss_semantic, 'GaussianSemanticLoss', num_classes=num_classes, free_class=free_class
                 )
             )
+
+    @property
+    def provides_coarse_gaussians(self) -> bool:
+        """Whether the output carries ``coarse_feats`` / ``coarse_means`` for the decoder."""
+        return self.coarse_stream is not None
 
     def forward(
         self,
@@ -174,27 +183,22 @@ class LatentGaussianEncoder(BaseModule):
         lidar2img: Tensor,
         img_shape: Sequence[int],
         generator: torch.Generator | None = None,
-    ) -> dict:
+    ) -> EncoderOutput:
         """Encode.
 
         Args:
             pyramid (Sequence[Tensor]): V_0..V_L, each (B, C_l, X_l, Y_l, Z_l)
                 (paper: (B, 32, 200, 200, 16), (B, 64, 100, 100, 8), (B, 96, 50, 50, 4)).
             img_feats (Sequence[Tensor]): FPN levels, each (B, N, C, H_l, W_l).
-            lidar2img (Tensor): (B, N, 4, 4) ego -> augmented-image pixels (u d, v d, d, 1).
+            lidar2img (Tensor): (B, N, 4, 4) grid-frame points -> augmented-image pixels
+                (u d, v d, d, 1) (the data's ``grid2img``).
             img_shape (Sequence[int]): (H_img, W_img) pixels.
             generator (torch.Generator | None): randomness of the voxel sampling.
 
         Returns:
-            dict: ``voxel_feats`` V (B, C, X, Y, Z); ``occupancy`` (B, X, Y, Z) eq. (1);
-            ``semantic_probs`` (B, K', X, Y, Z) splatted class probabilities times occupancy
-            (K' = num_classes - 1 without the free class); ``gaussians``: dict of the concatenated
-            streams, ``means`` (B, G, 3) m, ``scales`` (B, G, 3) m, ``rotations`` (B, G, 4),
-            ``opacities`` (B, G), ``features`` (B, G, C), ``semantic_logits`` (B, G, K'),
-            ``stream_sizes`` (list of G_s, in stream order); ``queries`` / ``coords``: lists of the
-            refined per-stream features (B, G_s, C) and voxel centres (B, G_s, 3);
-            ``coarse_feats`` (B, G_c, C) refined features of ``coarse_stream`` and
-            ``coarse_means`` (B, G_c, 3) its decoded Gaussian centres (both None with no coarse stream).
+            EncoderOutput: V, occupancy (eq. (1)), splatted semantic probabilities, the concatenated
+            Gaussians, the refined per-stream queries and, with a coarse stream, its features and
+            Gaussian centres for the decoder.
         """
         if len(pyramid) <= max(self.stream_levels):
             raise ValueError(
@@ -217,20 +221,23 @@ class LatentGaussianEncoder(BaseModule):
             if self.smsa is not None:
                 queries = self.smsa[lvl](queries, poses, coords)
         per_stream = [head(q, c) for head, q, c in zip(self.heads, queries, coords)]
-        gaussians = {key: torch.cat([g[key] for g in per_stream], 1) for key in GAUSSIAN_KEYS}
-        gaussians['stream_sizes'] = [q.shape[1] for q in queries]
-        probs = gaussians['semantic_logits'].softmax(-1)
+        gaussians = Gaussians(
+            **{key: torch.cat([g[key] for g in per_stream], 1) for key in GAUSSIAN_KEYS},
+            stream_sizes=[q.shape[1] for q in queries],
+            stream_names=list(self.stream_names),
+        )
+        probs = gaussians.semantic_logits.softmax(-1)
         occ, feat = self.splatter(
-            gaussians['means'],
-            gaussians['scales'],
-            gaussians['rotations'],
-            gaussians['opacities'],
-            torch.cat([gaussians['features'], probs.to(gaussians['features'].dtype)], -1),
+            gaussians.means,
+            gaussians.scales,
+            gaussians.rotations,
+            gaussians.opacities,
+            torch.cat([gaussians.features, probs.to(gaussians.features.dtype)], -1),
         )
         splat_feats, semantic_probs = feat.split([self.embed_dims, probs.shape[-1]], dim=1)
         voxel_feats = self.merge(splat_feats.to(pyramid[0].dtype), pyramid)
-        coarse = self.coarse_stream
-        return dict(
+        coarse = None if self.coarse_stream is None else self.stream_names.index(self.coarse_stream)
+        return EncoderOutput(
             voxel_feats=voxel_feats,
             occupancy=occ,
             semantic_probs=semantic_probs,
@@ -241,11 +248,13 @@ class LatentGaussianEncoder(BaseModule):
             coarse_means=None if coarse is None else per_stream[coarse]['means'],
         )
 
-    def loss(self, encoder_out: dict, voxel_semantics: Tensor, mask_camera: Tensor) -> dict[str, Tensor]:
+    def loss(
+        self, encoder_out: EncoderOutput, voxel_semantics: Tensor, mask_camera: Tensor
+    ) -> dict[str, Tensor]:
         """Auxiliary Gaussian semantic loss (empty dict when ``loss_semantic`` is None).
 
         Args:
-            encoder_out (dict): output of :meth:`forward`.
+            encoder_out (EncoderOutput): output of :meth:`forward`.
             voxel_semantics (Tensor): (B, X, Y, Z) long Occ3D labels.
             mask_camera (Tensor): (B, X, Y, Z) bool visible mask.
 
@@ -256,7 +265,7 @@ class LatentGaussianEncoder(BaseModule):
             return {}
         return dict(
             loss_gaussian_sem=self.loss_semantic(
-                encoder_out['semantic_probs'], encoder_out['occupancy'], voxel_semantics, mask_camera
+                encoder_out.semantic_probs, encoder_out.occupancy, voxel_semantics, mask_camera
             )
         )
 

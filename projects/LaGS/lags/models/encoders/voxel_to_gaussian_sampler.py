@@ -1,6 +1,6 @@
 """Voxel-to-Gaussian sampling (stage 5): turn a dense voxel volume into a sparse point set."""
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -8,7 +8,7 @@ from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor
 
-from ..layers.defaults import OCC3D_RANGE
+from ...structures import GridSpec
 
 SAMPLE_MODES = ('multinomial', 'topk')
 
@@ -53,16 +53,17 @@ class VoxelToGaussianSampler(BaseModule):
     Args:
         num_points (int): k_s (paper: 8192 fine from V0, 512 coarse from V2).
         pool_kernel (int): n, kernel and stride of the max-pool (paper: 2).
-        occ_range (Sequence[float]): metres covered by the volume.
+        grid (GridSpec | Mapping): the voxel grid; the sampled volume (any pyramid level) covers
+            its range, so a voxel's centre is ``min + (index + 0.5) * size / volume shape``.
         train_mode (str): 'multinomial' (paper) or 'topk' while training.
         test_mode (str): the same choice in eval mode ('topk' for deterministic inference).
     """
 
     def __init__(
         self,
+        grid: GridSpec | Mapping,
         num_points: int = 8192,
         pool_kernel: int = 2,
-        occ_range: Sequence[float] = OCC3D_RANGE,
         train_mode: str = 'multinomial',
         test_mode: str = 'multinomial',
         init_cfg: dict | None = None,
@@ -75,7 +76,7 @@ class VoxelToGaussianSampler(BaseModule):
             raise ValueError(f'num_points ({num_points}) and pool_kernel ({pool_kernel}) must be >= 1')
         self.num_points = num_points
         self.pool_kernel = pool_kernel
-        self.occ_range = tuple(float(v) for v in occ_range)
+        self.grid = GridSpec.coerce(grid)
         self.train_mode = train_mode
         self.test_mode = test_mode
 
@@ -131,5 +132,5 @@ class VoxelToGaussianSampler(BaseModule):
         voxel_index = cell_voxel.gather(1, chosen)
         b, c = volume.shape[:2]
         feats = volume.flatten(2).gather(2, voxel_index.unsqueeze(1).expand(b, c, k)).transpose(1, 2)
-        coords = voxel_centres(voxel_index, volume.shape[2:], self.occ_range)
+        coords = voxel_centres(voxel_index, volume.shape[2:], self.grid.range)
         return dict(feats=feats, coords=coords, voxel_index=voxel_index)

@@ -8,7 +8,7 @@ from mmengine.model import BaseModule
 from torch import Tensor, nn
 
 from ..decoders.deformable_attention_3d import LaGSDeformableAttention3D
-from .spatial_cross_attention import LaGSSpatialCrossAttention
+from ..utils import inject_shared
 
 
 @MODELS.register_module()
@@ -25,7 +25,9 @@ class LaGSCOTRVoxelLayer(BaseModule):
         num_points (int): 3D sampling points per head.
         ffn_channels (int): FFN hidden width.
         num_levels (int): image feature levels the SCA reads.
-        sca_cfg (dict | None): overrides for :class:`LaGSSpatialCrossAttention`.
+        sca_cfg (dict | None): config of the cross-attention (default type
+            ``LaGSSpatialCrossAttention``). ``embed_dims`` and ``num_levels`` come from this layer
+            (a different value in ``sca_cfg`` raises); ``dropout`` defaults to this layer's.
         dropout (float): attention / FFN dropout.
     """
 
@@ -44,9 +46,14 @@ class LaGSCOTRVoxelLayer(BaseModule):
         self.self_attn = LaGSDeformableAttention3D(
             embed_dims=embed_dims, num_heads=num_heads, num_points=num_points, dropout=dropout
         )
-        sca = dict(embed_dims=embed_dims, num_levels=num_levels, dropout=dropout)
-        sca.update(sca_cfg or {})
-        self.cross_attn = LaGSSpatialCrossAttention(**sca)
+        self.cross_attn = MODELS.build(
+            inject_shared(
+                {'dropout': dropout, **(sca_cfg or {})},
+                'LaGSSpatialCrossAttention',
+                embed_dims=embed_dims,
+                num_levels=num_levels,
+            )
+        )
         self.ffn = FFN(embed_dims=embed_dims, feedforward_channels=ffn_channels, ffn_drop=dropout)
         self.norms = nn.ModuleList(nn.LayerNorm(embed_dims) for _ in range(3))
 

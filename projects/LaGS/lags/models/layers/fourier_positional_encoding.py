@@ -1,14 +1,14 @@
 """Fourier-feature positional encoding of 3D coordinates (stage 9 of the architecture)."""
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping
 
 import torch
 from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor, nn
 
-from .defaults import OCC3D_RANGE
+from ...structures import GridSpec
 
 
 def fourier_features(coords01: Tensor, num_frequencies: int) -> Tensor:
@@ -42,27 +42,22 @@ class LaGSFourierPositionalEncoding(BaseModule):
     Args:
         embed_dims (int): C, output channels.
         num_frequencies (int): F octaves per axis; 8 reaches a period of 80 m / 2**7 = 0.625 m in x.
-        occ_range (Sequence[float]): (x_min, y_min, z_min, x_max, y_max, z_max) metres used to
-            normalise coordinates to [0, 1].
+        grid (GridSpec | Mapping): the voxel grid (``GridSpec`` or its config dict); coordinates
+            are normalised to [0, 1] over its range.
     """
 
     def __init__(
         self,
+        grid: GridSpec | Mapping,
         embed_dims: int = 256,
         num_frequencies: int = 8,
-        occ_range: Sequence[float] = OCC3D_RANGE,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
-        if len(occ_range) != 6:
-            raise ValueError(f'occ_range must have 6 values (min xyz, max xyz), got {occ_range}')
         if num_frequencies < 1:
             raise ValueError(f'num_frequencies must be >= 1, got {num_frequencies}')
+        self.grid = GridSpec.coerce(grid)
         self.num_frequencies = num_frequencies
-        self.register_buffer('range_min', torch.tensor(occ_range[:3], dtype=torch.float32), persistent=False)
-        self.register_buffer(
-            'range_size', torch.tensor(occ_range[3:], dtype=torch.float32) - self.range_min, persistent=False
-        )
         self.mlp = nn.Sequential(
             nn.Linear(6 * num_frequencies, embed_dims),
             nn.ReLU(inplace=True),
@@ -70,8 +65,13 @@ class LaGSFourierPositionalEncoding(BaseModule):
         )
 
     def normalise(self, coords: Tensor) -> Tensor:
-        """(..., 3) metres -> (..., 3) in [0, 1] over ``occ_range`` (not clamped)."""
-        return (coords - self.range_min.to(coords)) / self.range_size.to(coords)
+        """(..., 3) metres -> (..., 3) in [0, 1] over the grid range (not clamped).
+
+        The range is taken in float32 and then cast to ``coords``' dtype (not computed in that
+        dtype), so a float64 or bf16 input sees the same corner and extent as the float32 model.
+        """
+        lo = self.grid.min_tensor(coords.device, torch.float32).to(coords)
+        return (coords - lo) / self.grid.size_tensor(coords.device, torch.float32).to(coords)
 
     def forward(self, coords: Tensor) -> Tensor:
         """Encode coordinates.

@@ -1,6 +1,6 @@
 """Sliding-window self-attention over a serialized point set (WSA; stages 7 and 9)."""
 
-from collections.abc import Sequence
+from collections.abc import Mapping
 
 from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
@@ -8,7 +8,7 @@ from torch import Tensor, nn
 
 from lags import ops
 
-from .defaults import OCC3D_RANGE
+from ...structures import GridSpec
 from .serialization_order import serialization_order
 
 
@@ -21,23 +21,23 @@ class LaGSSerializedWindowAttention(BaseModule):
     memory in the number of points). The positional embedding is added to queries and keys only.
 
     Args:
+        grid (GridSpec | Mapping): the voxel grid; its range normalises coordinates for the curve.
         embed_dims (int): C.
         num_heads (int): attention heads; C must be divisible by it.
         window (int): w, the band width (paper: 1024).
         serialize_depth (int): curve depth, bits per axis (paper: 8).
         serialize_order (str): curve, see ``lags.ops.serialize`` (paper: 'hilbert').
-        occ_range (Sequence[float]): grid range used to normalise coordinates for the curve.
         dropout (float): dropout on the output projection.
     """
 
     def __init__(
         self,
+        grid: GridSpec | Mapping,
         embed_dims: int = 256,
         num_heads: int = 8,
         window: int = 1024,
         serialize_depth: int = 8,
         serialize_order: str = 'hilbert',
-        occ_range: Sequence[float] = OCC3D_RANGE,
         dropout: float = 0.0,
         init_cfg: dict | None = None,
     ) -> None:
@@ -50,7 +50,7 @@ class LaGSSerializedWindowAttention(BaseModule):
         self.window = window
         self.serialize_depth = serialize_depth
         self.serialize_order = serialize_order
-        self.occ_range = tuple(float(v) for v in occ_range)
+        self.grid = GridSpec.coerce(grid)
         self.q_proj = nn.Linear(embed_dims, embed_dims)
         self.k_proj = nn.Linear(embed_dims, embed_dims)
         self.v_proj = nn.Linear(embed_dims, embed_dims)
@@ -77,7 +77,7 @@ class LaGSSerializedWindowAttention(BaseModule):
                 f'x {tuple(x.shape)}, pos {tuple(pos.shape)} and coords {tuple(coords.shape)} disagree'
             )
         perm, inverse = serialization_order(
-            coords, self.occ_range, self.serialize_depth, self.serialize_order
+            coords, self.grid.range, self.serialize_depth, self.serialize_order
         )
         channels = x.shape[-1]
         idx = perm.unsqueeze(-1).expand(-1, -1, channels)

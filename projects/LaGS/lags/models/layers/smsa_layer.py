@@ -1,13 +1,13 @@
 """Serialized Multi-Stream Attention (SMSA, stage 9): the only place where streams exchange information."""
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor, nn
 
-from .defaults import OCC3D_RANGE
+from ...structures import GridSpec
 from .serialized_window_attention import LaGSSerializedWindowAttention
 
 
@@ -22,37 +22,44 @@ class SMSALayer(BaseModule):
     being split back into streams. A pre-norm residual block: ``x = x + WSA(LN(x))``.
 
     Args:
+        grid (GridSpec | Mapping): the voxel grid; its range normalises coordinates for the curve.
         num_streams (int): number of streams merged.
         embed_dims (int): C.
         num_heads (int): WSA heads.
         window (int): WSA window (paper: 1024).
         serialize_depth (int): Hilbert depth (paper: 8).
         serialize_order (str): space-filling curve.
-        occ_range (Sequence[float]): grid range in metres.
         dropout (float): attention dropout.
     """
 
     def __init__(
         self,
+        grid: GridSpec | Mapping,
         num_streams: int = 2,
         embed_dims: int = 256,
         num_heads: int = 8,
         window: int = 1024,
         serialize_depth: int = 8,
         serialize_order: str = 'hilbert',
-        occ_range: Sequence[float] = OCC3D_RANGE,
         dropout: float = 0.0,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
         if num_streams < 1:
             raise ValueError(f'num_streams must be >= 1, got {num_streams}')
+        self.grid = GridSpec.coerce(grid)
         self.num_streams = num_streams
         self.level_embed = nn.Parameter(torch.zeros(num_streams, embed_dims))
         nn.init.normal_(self.level_embed, std=0.02)
         self.norm = nn.LayerNorm(embed_dims)
         self.attn = LaGSSerializedWindowAttention(
-            embed_dims, num_heads, window, serialize_depth, serialize_order, occ_range, dropout
+            grid=self.grid,
+            embed_dims=embed_dims,
+            num_heads=num_heads,
+            window=window,
+            serialize_depth=serialize_depth,
+            serialize_order=serialize_order,
+            dropout=dropout,
         )
 
     def forward(

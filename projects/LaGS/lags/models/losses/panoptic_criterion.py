@@ -1,13 +1,16 @@
-"""Matching and losses of the panoptic mask decoder (ARCHITECTURE.md "Training").
+"""Matching and losses of the panoptic mask decoder (docs/decoder.md "Matching and losses").
 
 Per decoder layer (deep supervision) and sample:
 
-* instance (detection) queries are Hungarian-matched to GT instances on focal class cost (2), box
-  L1 cost (0.25), mask BCE cost (1) and dice cost (1); matched queries get focal class (2), box L1
-  (0.25), mask BCE (100, positive weight 8) and dice (5) losses, unmatched ones the focal
-  "no object" target;
+* instance (detection) queries are Hungarian-matched to GT instances (the paper's costs: focal
+  class 2, box L1 0.25, mask BCE 1, dice 1); matched queries get class, box, mask BCE and dice
+  losses (paper: 2, 0.25, 100 with positive weight 8, 5), unmatched ones the focal "no object"
+  target;
 * semantic (stuff) queries are matched on mask BCE + dice costs only, one GT mask per stuff class
-  present in the visible region; losses: focal class (2), mask BCE (5), dice (5).
+  present in the visible region; losses: class, mask BCE, dice (paper: 2, 5, 5).
+
+The loss and cost weights are configuration (``model.decoder.criterion`` in
+``configs/_base_/models/lags_v99.py``), as in mmdet's Mask2Former configs.
 
 Visible region: ``mask_camera`` and not ``ignore_label``; masks are neither matched nor supervised
 outside it. Free voxels are negatives of every mask (free = "no mask", see ``panoptic_merge``).
@@ -23,6 +26,7 @@ would often miss (a car covers ~0.05% of the grid).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 from mmdet.utils import reduce_mean
@@ -31,9 +35,25 @@ from mmengine.model import BaseModule
 from mmengine.structures import InstanceData
 from torch import Tensor
 
+from ...structures import NO_GT, PanopticClasses
 from ..task_modules.box_coder_3d import BOX_CODE_SIZE, encode_boxes_3d
 
-_GT_KEYS = ('gt_pano_sem', 'gt_pano_inst', 'mask_camera', 'gt_bboxes_3d', 'gt_labels_3d', 'gt_instance_ids')
+#: Dense GT fields a data sample must carry (``LaGSLoadOccPanopticGT`` + ``LaGSPackOccInputs``).
+GT_FIELDS = ('gt_pano_sem', 'gt_pano_inst', 'mask_camera')
+
+
+@dataclass
+class LaGSCriterionResult:
+    """What the criterion returns.
+
+    Attributes:
+        losses: ``loss_*`` of the last decoder layer and ``d{i}.loss_*`` of the earlier ones.
+        assigned_ids: per sample (Q_i,) int64 GT instance id the last layer matched to each instance
+            query (``NO_GT`` = background); clip training carries it to the next frame.
+    """
+
+    losses: dict[str, Tensor]
+    assigned_ids: list[Tensor]
 
 
 def _boxes_tensor(boxes) -> Tensor:
@@ -54,105 +74,72 @@ class LaGSPanopticCriterion(BaseModule):
         thing_classes: dataset class of each instance-query logit (nuScenes: 1..10).
         stuff_classes: dataset class of each semantic-query logit (nuScenes: 0, 11..16).
         free_label: the free class (17), never a mask target.
+        inst_cls_loss / inst_box_loss / inst_mask_loss / inst_dice_loss: mmdet loss configs of the
+            matched instance queries (mask losses: sigmoid BCE with ``class_weight`` = positive weight,
+            and dice).
+        sem_cls_loss / sem_mask_loss / sem_dice_loss: the same for the semantic queries.
+        inst_assigner / sem_assigner: ``LaGSHungarianAssigner3D`` configs with their match costs.
         ignore_label: voxels of this GT class are outside the supervised region.
-        num_match_points: visible voxels sampled per sample for the matching costs.
+        num_match_points: visible voxels sampled per sample for the matching costs (Mask2Former: 12544).
         box_code_weights: per-value weights of the box L1 loss over the 10 box codes (PETR's: velocity
             0.2).
-        inst_*/sem_* loss configs and the two assigners: the paper's weights by default.
     """
 
     def __init__(
         self,
-        thing_classes: Sequence[int] = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10),
-        stuff_classes: Sequence[int] = (0, 11, 12, 13, 14, 15, 16),
-        free_label: int = 17,
+        thing_classes: Sequence[int],
+        stuff_classes: Sequence[int],
+        free_label: int,
+        inst_cls_loss: dict,
+        inst_box_loss: dict,
+        inst_mask_loss: dict,
+        inst_dice_loss: dict,
+        sem_cls_loss: dict,
+        sem_mask_loss: dict,
+        sem_dice_loss: dict,
+        inst_assigner: dict,
+        sem_assigner: dict,
         ignore_label: int = 255,
         num_match_points: int = 12544,
         box_code_weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2),
-        inst_cls_loss: dict | None = None,
-        inst_box_loss: dict | None = None,
-        inst_mask_loss: dict | None = None,
-        inst_dice_loss: dict | None = None,
-        sem_cls_loss: dict | None = None,
-        sem_mask_loss: dict | None = None,
-        sem_dice_loss: dict | None = None,
-        inst_assigner: dict | None = None,
-        sem_assigner: dict | None = None,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
-        overlap = set(thing_classes) & set(stuff_classes)
-        if overlap or free_label in set(thing_classes) | set(stuff_classes):
-            raise ValueError(
-                f'thing_classes {tuple(thing_classes)}, stuff_classes {tuple(stuff_classes)} and free_label '
-                f'{free_label} must be disjoint'
-            )
+        self.classes = PanopticClasses.of(thing_classes, stuff_classes, free_label)
         if len(box_code_weights) != BOX_CODE_SIZE:
             raise ValueError(f'box_code_weights needs {BOX_CODE_SIZE} values, got {len(box_code_weights)}')
         if num_match_points <= 0:
             raise ValueError(f'num_match_points must be positive, got {num_match_points}')
-        self.thing_classes = tuple(int(c) for c in thing_classes)
-        self.stuff_classes = tuple(int(c) for c in stuff_classes)
-        self.free_label = free_label
+        self.thing_classes = self.classes.thing
+        self.stuff_classes = self.classes.stuff
+        self.free_label = self.classes.free
         self.ignore_label = ignore_label
         self.num_match_points = num_match_points
         self.register_buffer('box_code_weights', torch.tensor(box_code_weights), persistent=False)
 
-        def focal(weight: float) -> dict:
-            return dict(type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0, alpha=0.25, loss_weight=weight)
-
-        def bce(weight: float, pos_weight: float | None = None) -> dict:
-            # mmdet's sigmoid CrossEntropyLoss passes class_weight to BCE as pos_weight.
-            cw = None if pos_weight is None else [pos_weight]
-            return dict(type='mmdet.CrossEntropyLoss', use_sigmoid=True, class_weight=cw, loss_weight=weight)
-
-        def dice(weight: float) -> dict:
-            return dict(
-                type='mmdet.DiceLoss',
-                use_sigmoid=True,
-                activate=True,
-                naive_dice=True,
-                eps=1.0,
-                loss_weight=weight,
-            )
-
-        self.inst_cls_loss = MODELS.build(inst_cls_loss or focal(2.0))
-        self.inst_box_loss = MODELS.build(inst_box_loss or dict(type='mmdet.L1Loss', loss_weight=0.25))
-        self.inst_mask_loss = MODELS.build(inst_mask_loss or bce(100.0, pos_weight=8.0))
-        self.inst_dice_loss = MODELS.build(inst_dice_loss or dice(5.0))
-        self.sem_cls_loss = MODELS.build(sem_cls_loss or focal(2.0))
-        self.sem_mask_loss = MODELS.build(sem_mask_loss or bce(5.0))
-        self.sem_dice_loss = MODELS.build(sem_dice_loss or dice(5.0))
-        mask_costs = [
-            dict(type='mmdet.CrossEntropyLossCost', use_sigmoid=True, weight=1.0),
-            dict(type='mmdet.DiceCost', pred_act=True, eps=1.0, naive_dice=True, weight=1.0),
-        ]
-        self.inst_assigner = TASK_UTILS.build(
-            inst_assigner
-            or dict(
-                type='LaGSHungarianAssigner3D',
-                match_costs=[
-                    dict(type='mmdet.FocalLossCost', alpha=0.25, gamma=2.0, weight=2.0),
-                    dict(type='LaGSBBox3DL1Cost', weight=0.25),
-                    *mask_costs,
-                ],
-            )
-        )
-        self.sem_assigner = TASK_UTILS.build(
-            sem_assigner or dict(type='LaGSHungarianAssigner3D', match_costs=mask_costs)
-        )
+        self.inst_cls_loss = MODELS.build(inst_cls_loss)
+        self.inst_box_loss = MODELS.build(inst_box_loss)
+        self.inst_mask_loss = MODELS.build(inst_mask_loss)
+        self.inst_dice_loss = MODELS.build(inst_dice_loss)
+        self.sem_cls_loss = MODELS.build(sem_cls_loss)
+        self.sem_mask_loss = MODELS.build(sem_mask_loss)
+        self.sem_dice_loss = MODELS.build(sem_dice_loss)
+        self.inst_assigner = TASK_UTILS.build(inst_assigner)
+        self.sem_assigner = TASK_UTILS.build(sem_assigner)
 
     # ------------------------------------------------------------------ targets
-    def prepare_targets(self, gt: dict, grid_shape: Sequence[int], device: torch.device) -> dict:
+    def prepare_targets(self, sample, grid_shape: Sequence[int], device: torch.device) -> dict:
         """Per-sample targets, shared by all decoder layers.
 
         Args:
-            gt: dict with ``gt_pano_sem`` (X, Y, Z) long, ``gt_pano_inst`` (X, Y, Z) long (0 = none),
-                ``mask_camera`` (X, Y, Z) bool, ``gt_bboxes_3d`` (M, 9) Tensor [x, y, z (gravity
-                centre), l, w, h, yaw, vx, vy] metres / rad / m/s or mmdet3d boxes with velocity,
-                ``gt_labels_3d`` (M,) dataset classes (thing classes), ``gt_instance_ids`` (M,) ids
-                as in ``gt_pano_inst``. Instances with voxels but no box are supervised without a box
-                loss (class = their most frequent voxel class); boxes without voxels are fine.
+            sample: a ``Det3DDataSample`` as ``LaGSPackOccInputs`` packs it, in the grid frame
+                (``LaGSGridFrame``): data fields ``gt_pano_sem`` (X, Y, Z) long, ``gt_pano_inst``
+                (X, Y, Z) long (0 = none), ``mask_camera`` (X, Y, Z) bool, and ``gt_instances_3d``
+                with ``bboxes_3d`` (M boxes with velocity: mmdet3d boxes or an (M, 9) Tensor [x, y, z
+                (gravity centre), l, w, h, yaw, vx, vy] metres / rad / m/s), ``labels_3d`` (M,)
+                dataset classes (thing classes) and ``instance_ids`` (M,) ids as in ``gt_pano_inst``.
+                Instances with voxels but no box are supervised without a box loss (class = their
+                most frequent voxel class); boxes without voxels are fine.
             grid_shape: (X, Y, Z) of the decoder's volume.
 
         Returns:
@@ -160,40 +147,42 @@ class LaGSPanopticCriterion(BaseModule):
             ``labels`` (logit index), ``masks`` (M, N) bool over the visible voxels, and for ``inst``
             ``bboxes`` (M, 10) codes and ``bboxes_valid`` (M,) bool.
         """
-        missing = [k for k in _GT_KEYS if k not in gt]
-        if missing:
-            raise KeyError(f'panoptic GT is missing keys {missing} (has {sorted(gt)})')
+        missing = [k for k in GT_FIELDS if k not in sample]
+        if missing or 'gt_instances_3d' not in sample:
+            raise KeyError(
+                f'the data sample lacks the panoptic GT {missing or ["gt_instances_3d"]}: load it with '
+                'LaGSLoadOccPanopticGT and pack it with LaGSPackOccInputs'
+            )
         grid_shape = tuple(int(s) for s in grid_shape)
-        for key in ('gt_pano_sem', 'gt_pano_inst', 'mask_camera'):
-            if tuple(gt[key].shape) != grid_shape:
+        for key in GT_FIELDS:
+            if tuple(sample.get(key).shape) != grid_shape:
                 raise ValueError(
-                    f'{key} has shape {tuple(gt[key].shape)}, the decoder volume is {grid_shape}'
+                    f'{key} has shape {tuple(sample.get(key).shape)}, the decoder volume is {grid_shape}'
                 )
-        sem = gt['gt_pano_sem'].to(device).long().flatten()
-        inst = gt['gt_pano_inst'].to(device).long().flatten()
-        visible = gt['mask_camera'].to(device).bool().flatten() & (sem != self.ignore_label)
+        sem = sample.gt_pano_sem.to(device).long().flatten()
+        inst = sample.gt_pano_inst.to(device).long().flatten()
+        visible = sample.mask_camera.to(device).bool().flatten() & (sem != self.ignore_label)
         vis_idx = visible.nonzero().squeeze(1)
         sem_vis, inst_vis = sem[vis_idx], inst[vis_idx]
 
-        boxes = _boxes_tensor(gt['gt_bboxes_3d']).to(device).float()
-        box_labels = gt['gt_labels_3d'].to(device).long()
-        box_ids = gt['gt_instance_ids'].to(device).long()
+        gt_inst = sample.gt_instances_3d
+        boxes = _boxes_tensor(gt_inst.bboxes_3d).to(device).float()
+        box_labels = gt_inst.labels_3d.to(device).long()
+        box_ids = gt_inst.instance_ids.to(device).long()
         if boxes.dim() != 2 or boxes.shape[1] != 9 or not (len(boxes) == len(box_labels) == len(box_ids)):
             raise ValueError(
                 f'gt_bboxes_3d {tuple(boxes.shape)} must be (M, 9) with M = len(gt_labels_3d) '
                 f'({len(box_labels)}) = len(gt_instance_ids) ({len(box_ids)})'
             )
-        bad = ~torch.isin(box_labels, torch.as_tensor(self.thing_classes, device=device))
+        bad = ~self.classes.is_thing(box_labels)
         if bool(bad.any()):
             raise ValueError(
                 f'gt_labels_3d holds classes {box_labels[bad].tolist()} outside thing_classes '
                 f'{self.thing_classes}'
             )
-        thing_lut = torch.full((max(self.thing_classes) + 1,), -1, dtype=torch.long, device=device)
-        thing_lut[list(self.thing_classes)] = torch.arange(len(self.thing_classes), device=device)
 
         # Instances = boxes plus ids that occur only in the voxels (e.g. a box dropped by a range filter).
-        voxel_ids = torch.unique(inst[inst > 0])
+        voxel_ids = torch.unique(inst[inst != NO_GT])
         extra_ids = voxel_ids[~torch.isin(voxel_ids, box_ids)]
         extra_labels = []
         for iid in extra_ids.tolist():
@@ -204,7 +193,7 @@ class LaGSPanopticCriterion(BaseModule):
                 )
             extra_labels.append(cls)
         all_ids = torch.cat([box_ids, extra_ids])
-        all_labels = thing_lut[torch.cat([box_labels, box_labels.new_tensor(extra_labels)])]
+        all_labels = self.classes.thing_index(torch.cat([box_labels, box_labels.new_tensor(extra_labels)]))
         codes = torch.cat([encode_boxes_3d(boxes), boxes.new_zeros(len(extra_ids), BOX_CODE_SIZE)])
         valid = torch.cat(
             [boxes.new_ones(len(boxes), dtype=torch.bool), boxes.new_zeros(len(extra_ids), dtype=torch.bool)]
@@ -274,8 +263,10 @@ class LaGSPanopticCriterion(BaseModule):
         if n_t > len(pred):
             raise ValueError(f'{n_t} track GT ids for only {len(pred)} instance queries')
         inds = torch.zeros(len(pred), dtype=torch.long, device=mask_embed.device)
-        # A track keeps the GT instance with its id; a track whose id is gone (or <= 0) is a negative.
-        same = (fixed.to(gt.instance_ids.device)[:, None] == gt.instance_ids[None, :]) & (fixed[:, None] > 0)
+        # A track keeps the GT instance with its id; a track whose id is gone (or NO_GT) is a negative.
+        same = (fixed.to(gt.instance_ids.device)[:, None] == gt.instance_ids[None, :]) & (
+            fixed[:, None] != NO_GT
+        )
         has_gt = same.any(1)
         track_gt = same.float().argmax(1)
         inds[:n_t][has_gt] = track_gt[has_gt] + 1
@@ -293,13 +284,9 @@ class LaGSPanopticCriterion(BaseModule):
         vis_feats: list[Tensor],
         targets: list[dict],
         track_gt_ids: list[Tensor] | None = None,
-        assignments: list[Tensor] | None = None,
-    ) -> dict:
-        """Losses of one decoder layer; see :meth:`forward` for the inputs.
-
-        ``assignments``, when a list, receives per sample the (Q_i,) GT instance id matched to each
-        instance query (0 = background), for clip training to carry over to the next frame.
-        """
+    ) -> tuple[dict[str, Tensor], list[Tensor]]:
+        """Losses of one decoder layer and, per sample, the (Q_i,) GT instance id matched to each
+        instance query (``NO_GT`` = background); see :meth:`forward` for the inputs."""
         inst_logits, inst_embed, inst_boxes = (
             layer['inst_cls_logits'],
             layer['inst_mask_embed'],
@@ -307,7 +294,7 @@ class LaGSPanopticCriterion(BaseModule):
         )
         sem_logits, sem_embed = layer['sem_cls_logits'], layer['sem_mask_embed']
         num_things, num_stuff = inst_logits.shape[-1], sem_logits.shape[-1]
-        inst_labels, sem_labels = [], []
+        inst_labels, sem_labels, assigned_ids = [], [], []
         n_inst = inst_logits.new_zeros(())
         n_sem = inst_logits.new_zeros(())
         n_box = inst_logits.new_zeros(())
@@ -329,10 +316,9 @@ class LaGSPanopticCriterion(BaseModule):
             labels = torch.full_like(inds, num_things)
             labels[pos] = gt_i.labels[gt_of_pos]
             inst_labels.append(labels)
-            if assignments is not None:
-                matched = torch.zeros_like(inds)
-                matched[pos] = gt_i.instance_ids[gt_of_pos].to(inds)
-                assignments.append(matched)
+            matched = torch.full_like(inds, NO_GT)
+            matched[pos] = gt_i.instance_ids[gt_of_pos].to(inds)
+            assigned_ids.append(matched)
             n_inst = n_inst + len(pos)
             box_ok = gt_i.bboxes_valid[gt_of_pos]
             pos_box, gt_box = pos[box_ok], gt_of_pos[box_ok]
@@ -382,16 +368,15 @@ class LaGSPanopticCriterion(BaseModule):
             'loss_sem_mask': sums['sem_mask'] / n_sem,
             'loss_sem_dice': sums['sem_dice'] / n_sem,
         }
-        return losses
+        return losses, assigned_ids
 
     def forward(
         self,
         layers: list[dict],
         volume: Tensor,
-        batch_gt: list[dict],
+        batch_data_samples: Sequence,
         track_gt_ids: list[Tensor] | None = None,
-        return_assignment: bool = False,
-    ) -> dict[str, Tensor] | tuple[dict[str, Tensor], list[Tensor]]:
+    ) -> LaGSCriterionResult:
         """Losses of every decoder layer.
 
         Args:
@@ -399,30 +384,25 @@ class LaGSPanopticCriterion(BaseModule):
                 ``inst_mask_embed`` (B, Q_i, C), ``inst_boxes`` (B, Q_i, 10) codes, ``sem_cls_logits``
                 (B, Q_s, K_s), ``sem_mask_embed`` (B, Q_s, C).
             volume: (B, C, X, Y, Z) voxel features V (mask logit = embedding . V(x)).
-            batch_gt: B dicts of GT, see :meth:`prepare_targets`.
+            batch_data_samples: B data samples with the GT, see :meth:`prepare_targets`.
             track_gt_ids: optional per sample (Q_t,) GT instance ids of the track queries that lead the
                 instance queries: a track is assigned the GT with its id, or is a negative where that
-                id is absent or <= 0 (tracking: a GT keeps its track; a track whose GT is gone is never
-                re-matched); the other GT are Hungarian-matched among the remaining queries.
-
-            return_assignment: also return, per sample, the (Q_i,) GT instance id matched to each
-                instance query by the last layer (0 = background).
+                id is absent or ``NO_GT`` (tracking: a GT keeps its track; a track whose GT is gone is
+                never re-matched); the other GT are Hungarian-matched among the remaining queries.
 
         Returns:
-            ``loss_*`` of the last layer and ``d{i}.loss_*`` of the earlier ones (and the last
-            layer's assignment when ``return_assignment``).
+            the losses (``loss_*`` of the last layer, ``d{i}.loss_*`` of the earlier ones) and the last
+            layer's assignment.
         """
         bsz = volume.shape[0]
-        if len(batch_gt) != bsz:
-            raise ValueError(f'got {len(batch_gt)} GT dicts for a batch of {bsz}')
-        targets = [self.prepare_targets(gt, volume.shape[2:], volume.device) for gt in batch_gt]
+        if len(batch_data_samples) != bsz:
+            raise ValueError(f'got {len(batch_data_samples)} data samples for a batch of {bsz}')
+        targets = [self.prepare_targets(s, volume.shape[2:], volume.device) for s in batch_data_samples]
         vis_feats = [volume[b].flatten(1)[:, t['vis_idx']] for b, t in enumerate(targets)]  # [C, N] each
-        losses = {}
-        assignment: list[Tensor] = []
+        losses: dict[str, Tensor] = {}
+        assigned_ids: list[Tensor] = []
         for i, layer in enumerate(layers):
-            last = i == len(layers) - 1
-            prefix = '' if last else f'd{i}.'
-            sink = assignment if last and return_assignment else None
-            for k, v in self.loss_layer(layer, vis_feats, targets, track_gt_ids, sink).items():
-                losses[prefix + k] = v
-        return (losses, assignment) if return_assignment else losses
+            prefix = '' if i == len(layers) - 1 else f'd{i}.'
+            layer_losses, assigned_ids = self.loss_layer(layer, vis_feats, targets, track_gt_ids)
+            losses.update({prefix + k: v for k, v in layer_losses.items()})
+        return LaGSCriterionResult(losses=losses, assigned_ids=assigned_ids)

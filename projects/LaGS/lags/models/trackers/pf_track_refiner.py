@@ -15,7 +15,7 @@ Attention, FFN and MLP blocks are mmcv's / mmdet's; only their arrangement is sp
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping
 
 import torch
 from mmcv.cnn.bricks.transformer import FFN, MultiheadAttention
@@ -24,6 +24,7 @@ from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor, nn
 
+from ...structures import GridSpec
 from ..decoders.positional_encoding import sine_encoding
 from ..task_modules.box_coder_3d import BOX_CODE_SIZE, decode_boxes_3d, encode_boxes_3d
 from .track_instances import LaGSTrackInstances
@@ -72,6 +73,8 @@ class PFTrackRefiner(BaseModule):
     """History and future reasoning over the track queries of one sample.
 
     Args:
+        grid: the voxel grid (``GridSpec`` or its config dict); box centres are normalised over its
+            range for the positional embedding.
         embed_dims: C of the queries (paper: 256).
         num_heads: attention heads.
         ffn_dims: hidden width of the FFNs.
@@ -79,8 +82,6 @@ class PFTrackRefiner(BaseModule):
         num_future: F predicted frame steps (paper: 8).
         num_history_layers / num_future_layers: reasoning layers of each part (paper: 2 / 2).
         num_classes: K thing classes of the class head (nuScenes: 10).
-        occ_range: (x_min, y_min, z_min, x_max, y_max, z_max) metres; box centres are normalised over
-            it for the positional embedding.
         pos_num_feats: sine-encoding channels per axis of the positional embedding.
         num_reg_fcs: layers of the box and trajectory MLP heads.
         dropout: dropout of attentions and FFNs.
@@ -90,6 +91,7 @@ class PFTrackRefiner(BaseModule):
 
     def __init__(
         self,
+        grid: GridSpec | Mapping,
         embed_dims: int = 256,
         num_heads: int = 8,
         ffn_dims: int = 512,
@@ -98,7 +100,6 @@ class PFTrackRefiner(BaseModule):
         num_history_layers: int = 2,
         num_future_layers: int = 2,
         num_classes: int = 10,
-        occ_range: Sequence[float] = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4),
         pos_num_feats: int = 64,
         num_reg_fcs: int = 2,
         dropout: float = 0.1,
@@ -106,8 +107,6 @@ class PFTrackRefiner(BaseModule):
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
-        if len(occ_range) != 6 or any(occ_range[i + 3] <= occ_range[i] for i in range(3)):
-            raise ValueError(f'occ_range must be (x_min, y_min, z_min, x_max, y_max, z_max), got {occ_range}')
         if num_history < 1 or num_future < 1 or num_history_layers < 1 or num_future_layers < 1:
             raise ValueError(
                 'PFTrackRefiner needs num_history, num_future, num_history_layers, num_future_layers >= 1, '
@@ -119,12 +118,7 @@ class PFTrackRefiner(BaseModule):
         self.num_future = num_future
         self.num_classes = num_classes
         self.pos_num_feats = pos_num_feats
-        self.register_buffer('range_min', torch.tensor(occ_range[:3], dtype=torch.float32), persistent=False)
-        self.register_buffer(
-            'range_size',
-            torch.tensor(occ_range[3:], dtype=torch.float32) - torch.tensor(occ_range[:3]),
-            persistent=False,
-        )
+        self.grid = GridSpec.coerce(grid)
         if not self.enabled:
             return
         self.pos_mlp = MLP(3 * pos_num_feats, embed_dims, embed_dims, 2)
@@ -159,9 +153,15 @@ class PFTrackRefiner(BaseModule):
                 f'PFTrackRefiner was built for (C, K, H, F) = {ref}, the track instances have {sizes}'
             )
 
+    def _range(self, like: Tensor) -> tuple[Tensor, Tensor]:
+        """Grid corner and extent (3,) metres: computed in float32, then cast to ``like``'s dtype."""
+        lo = self.grid.min_tensor(like.device, torch.float32).to(like)
+        return lo, self.grid.size_tensor(like.device, torch.float32).to(like)
+
     def _pos(self, centres: Tensor) -> Tensor:
         """(..., 3) metric centres -> (..., C) positional embedding."""
-        points01 = (centres - self.range_min.to(centres)) / self.range_size.to(centres)
+        lo, size = self._range(centres)
+        points01 = (centres - lo) / size
         return self.pos_mlp(sine_encoding(points01, self.pos_num_feats).to(centres.dtype))
 
     def forward(self, instances: LaGSTrackInstances) -> LaGSTrackInstances:
@@ -206,7 +206,7 @@ class PFTrackRefiner(BaseModule):
             f = layer(f, query_pos, memory, mem_pos, pad)
         future = self.traj_head(f).view(num, self.num_future, 2)
 
-        lo, size = self.range_min.to(boxes), self.range_size.to(boxes)
+        lo, size = self._range(boxes)
         return instances.replace(
             query=x,
             cls_logits=cls_logits,

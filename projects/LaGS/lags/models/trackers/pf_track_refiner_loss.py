@@ -1,23 +1,48 @@
 """Supervision of the spatio-temporal refiner (stage 16), as PF-Track supervises it.
 
-* memory-bank loss: the refined class (sigmoid focal, weight 2) and box (L1 on the box codes,
-  weight 0.25) of every query, with the same targets as the decoder's last layer;
-* trajectory loss: L1 (weight 0.5) between the predicted and the ground-truth per-step xy motion.
+* memory-bank loss: the refined class (sigmoid focal; paper weight 2) and box (L1 on the box codes;
+  0.25) of every query, with the same targets as the decoder's last layer;
+* trajectory loss: L1 (0.5) between the predicted and the ground-truth per-step xy motion.
 
-The losses are mmdet's; this module only selects targets and normalises like the decoder criterion
-(by the number of positives over all ranks, at least 1).
+The weights are configuration (``lags_refiner_loss`` in ``configs/_base_/models/lags_tracking.py``).
+The losses are mmdet's; this module builds the targets of a clip frame from the GT instance ids the
+decoder's matching assigned to its queries, and normalises like the decoder criterion (by the number
+of positives over all ranks, at least 1).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from mmdet.utils import reduce_mean
 from mmdet3d.registry import MODELS
 from torch import Tensor, nn
 
+from ...structures import NO_GT, thing_logit_index
 from ..task_modules.box_coder_3d import BOX_CODE_SIZE, encode_boxes_3d
+from .ego_motion import relative_pose, transform_points
+from .track_instances import LaGSTrackInstances
+
+
+def grid_pose(sample) -> Tensor:
+    """(4, 4) float64 pose of the sample's grid frame in the global frame (``grid2global``, written
+    by ``LaGSGridFrame``)."""
+    if 'grid2global' not in sample.metainfo:
+        raise KeyError(
+            "data sample has no metainfo 'grid2global': add LaGSGridFrame to the pipeline before "
+            "LaGSPackOccInputs (it needs 'ego2global' and 'lidar2ego')"
+        )
+    return torch.as_tensor(np.asarray(sample.metainfo['grid2global']), dtype=torch.float64)
+
+
+def grid_boxes(sample) -> Tensor:
+    """(M, 9) [x, y, z (gravity centre), l, w, h, yaw, vx, vy] GT boxes of a sample, grid frame."""
+    boxes = sample.gt_instances_3d.bboxes_3d
+    if hasattr(boxes, 'gravity_center'):
+        return torch.cat([boxes.gravity_center, boxes.tensor[:, 3:9]], 1)
+    return boxes
 
 
 @MODELS.register_module()
@@ -25,7 +50,9 @@ class PFTrackRefinerLoss(nn.Module):
     """Memory-bank and trajectory losses of :class:`PFTrackRefiner`.
 
     Args:
-        cls_loss / box_loss / traj_loss: mmdet loss configs (defaults: FocalLoss weight 2.0,
+        thing_classes: dataset class of each refined class logit (the detector fills in the
+            decoder's).
+        cls_loss / box_loss / traj_loss: mmdet loss configs (paper: FocalLoss weight 2.0,
             L1Loss weight 0.25, L1Loss weight 0.5).
         box_code_weights: per-value weights of the box L1 over the 10 codes (velocity 0.2, as the
             decoder criterion).
@@ -33,22 +60,81 @@ class PFTrackRefinerLoss(nn.Module):
 
     def __init__(
         self,
-        cls_loss: dict | None = None,
-        box_loss: dict | None = None,
-        traj_loss: dict | None = None,
+        thing_classes: Sequence[int],
+        cls_loss: dict,
+        box_loss: dict,
+        traj_loss: dict,
         box_code_weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2),
     ) -> None:
         super().__init__()
         if len(box_code_weights) != BOX_CODE_SIZE:
             raise ValueError(f'box_code_weights needs {BOX_CODE_SIZE} values, got {len(box_code_weights)}')
-        self.cls_loss = MODELS.build(
-            cls_loss or dict(type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0, alpha=0.25, loss_weight=2.0)
-        )
-        self.box_loss = MODELS.build(box_loss or dict(type='mmdet.L1Loss', loss_weight=0.25))
-        self.traj_loss = MODELS.build(traj_loss or dict(type='mmdet.L1Loss', loss_weight=0.5))
+        self.thing_classes = tuple(int(c) for c in thing_classes)
+        self.cls_loss = MODELS.build(cls_loss)
+        self.box_loss = MODELS.build(box_loss)
+        self.traj_loss = MODELS.build(traj_loss)
         self.register_buffer('box_code_weights', torch.tensor(box_code_weights), persistent=False)
 
-    def forward(
+    def targets(
+        self, frame: LaGSTrackInstances, clip: Sequence, t: int
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Labels, boxes and trajectory targets of frame ``t``'s queries from their GT instance ids.
+
+        Args:
+            frame: the frame's queries; ``frame.gt_ids`` (Q,) is the GT instance id each was
+                assigned (``NO_GT``: background).
+            clip: the clip's data samples in time order (GT boxes in the grid frame, ``grid2global``).
+            t: index of the frame in ``clip``.
+
+        Returns:
+            ``labels`` (Q,) int64 thing-logit index (K = background), ``gt_boxes`` (Q, 9) metric boxes,
+            ``gt_future`` (Q, F, 2) per-step xy motion and ``gt_future_valid`` (Q, F) bool. The
+            trajectory target of step k is the GT centre displacement from frame t+k to t+k+1 of the
+            same instance, expressed in frame t (only where both frames are in the clip).
+        """
+        device = frame.device
+        num_things = len(self.thing_classes)
+        num_q = len(frame)
+        labels = torch.full((num_q,), num_things, dtype=torch.long, device=device)
+        gt_boxes = torch.zeros(num_q, 9, device=device)
+        gt_future = torch.zeros(num_q, frame.num_future, 2, device=device)
+        gt_future_valid = torch.zeros(num_q, frame.num_future, dtype=torch.bool, device=device)
+        pose_t = grid_pose(clip[t])
+        centres = []  # per future frame: {instance id: centre (3,) in frame t}
+        for k in range(t, len(clip)):
+            inst = clip[k].gt_instances_3d
+            if len(inst.instance_ids) == 0:
+                centres.append({})
+                continue
+            pts = grid_boxes(clip[k])[:, :3].to(torch.float64)
+            pts = transform_points(pts, relative_pose(grid_pose(clip[k]), pose_t))
+            centres.append({int(i): p for i, p in zip(inst.instance_ids.tolist(), pts)})
+        inst_t = clip[t].gt_instances_3d
+        row_of_id = {int(i): r for r, i in enumerate(inst_t.instance_ids.tolist())}
+        boxes_t = grid_boxes(clip[t]).to(device)
+        row_labels = thing_logit_index(inst_t.labels_3d, self.thing_classes)
+        for q, gid in enumerate(frame.gt_ids.tolist()):
+            if gid == NO_GT or gid not in row_of_id:
+                continue
+            row = row_of_id[gid]
+            labels[q] = row_labels[row]
+            gt_boxes[q] = boxes_t[row].float()
+            for step in range(min(frame.num_future, len(centres) - 1)):
+                a, b = centres[step].get(gid), centres[step + 1].get(gid)
+                if a is not None and b is not None:
+                    gt_future[q, step] = (b - a)[:2].float().to(device)
+                    gt_future_valid[q, step] = True
+        return labels, gt_boxes, gt_future, gt_future_valid
+
+    def forward(self, refined: LaGSTrackInstances, clip: Sequence, t: int) -> dict[str, Tensor]:
+        """Losses of frame ``t``'s refined queries (``refined.gt_ids``: their GT ids), see
+        :meth:`targets` and :meth:`loss_by_targets`."""
+        labels, gt_boxes, gt_future, gt_valid = self.targets(refined, clip, t)
+        return self.loss_by_targets(
+            refined.cls_logits, refined.boxes, refined.future_motion, labels, gt_boxes, gt_future, gt_valid
+        )
+
+    def loss_by_targets(
         self,
         cls_logits: Tensor,
         boxes: Tensor,

@@ -16,13 +16,14 @@ never from timestamps or hidden attributes. One tracker serves one sample of the
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping
 from typing import NamedTuple
 
 import torch
 from mmdet3d.registry import MODELS
 from torch import Tensor
 
+from ...structures import GridSpec
 from .ego_motion import relative_pose, rotate_xy, transform_boxes, transform_points
 from .track_instances import UNBORN_ID, LaGSTrackInstances
 
@@ -45,6 +46,8 @@ class LaGSRuntimeTracker:
     """Track life cycle and propagation for one sample (see the module docstring for the protocol).
 
     Args:
+        grid: the voxel grid (``GridSpec`` or its config dict); reference points are normalised over
+            its range.
         birth_score_thr: a new detection starts a track when its score exceeds this (paper: 0.4).
         track_score_thr: a track counts as seen in a frame when its score exceeds this (paper: 0.4).
         max_missed_frames: a track survives up to this many consecutive unseen frames (paper: 7).
@@ -57,12 +60,11 @@ class LaGSRuntimeTracker:
         use_future_motion: move tracks by the refiner's predicted step where one exists; otherwise
             (or when False) by velocity * dt.
         first_id: the first id of a sequence (0 is "no instance" in panoptic outputs).
-        occ_range: (x_min, y_min, z_min, x_max, y_max, z_max) metres; reference points are normalised
-            over it.
     """
 
     def __init__(
         self,
+        grid: GridSpec | Mapping,
         birth_score_thr: float = 0.4,
         track_score_thr: float = 0.4,
         max_missed_frames: int = 7,
@@ -71,7 +73,6 @@ class LaGSRuntimeTracker:
         fill_missed_with_prediction: bool = True,
         use_future_motion: bool = True,
         first_id: int = 1,
-        occ_range: Sequence[float] = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4),
     ) -> None:
         for name, thr in (
             ('birth_score_thr', birth_score_thr),
@@ -86,11 +87,6 @@ class LaGSRuntimeTracker:
             raise ValueError(
                 f'LaGSRuntimeTracker: first_id must be >= 1 (0 means no instance), got {first_id}'
             )
-        if len(occ_range) != 6 or any(occ_range[i + 3] <= occ_range[i] for i in range(3)):
-            raise ValueError(
-                f'LaGSRuntimeTracker: occ_range must be (x_min, y_min, z_min, x_max, y_max, z_max), '
-                f'got {occ_range}'
-            )
         self.birth_score_thr = float(birth_score_thr)
         self.track_score_thr = float(track_score_thr)
         self.max_missed_frames = int(max_missed_frames)
@@ -99,7 +95,7 @@ class LaGSRuntimeTracker:
         self.fill_missed_with_prediction = bool(fill_missed_with_prediction)
         self.use_future_motion = bool(use_future_motion)
         self.first_id = int(first_id)
-        self.occ_range = tuple(float(v) for v in occ_range)
+        self.grid = GridSpec.coerce(grid)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -112,8 +108,8 @@ class LaGSRuntimeTracker:
         self.awaiting_update = False
 
     def _range(self, like: Tensor) -> tuple[Tensor, Tensor]:
-        rng = torch.tensor(self.occ_range, dtype=like.dtype, device=like.device)
-        return rng[:3], rng[3:] - rng[:3]
+        """Grid corner and extent (3,) metres, computed in the dtype of ``like``."""
+        return self.grid.min_tensor(like.device, like.dtype), self.grid.size_tensor(like.device, like.dtype)
 
     # ------------------------------------------------------------------ start of a frame
     def propagate(

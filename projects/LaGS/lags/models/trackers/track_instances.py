@@ -15,9 +15,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ...structures import NO_GT
+from ..task_modules.box_coder_3d import decode_boxes_3d
+
 BOX_DIMS = 9  # [x, y, z, l, w, h, yaw, vx, vy]: metres, radians, m/s
 UNBORN_ID = -1  # id of a query that has not (yet) started a track
-NO_GT = -1  # gt_index of a query without an assigned ground-truth instance
 
 # field -> symbolic shape; Q = queries, C = embed dims, K = classes, H = history, F = future steps.
 _SHAPES: dict[str, tuple[str, ...]] = {
@@ -29,14 +31,14 @@ _SHAPES: dict[str, tuple[str, ...]] = {
     'ids': ('Q',),
     'age': ('Q',),
     'misses': ('Q',),
-    'gt_index': ('Q',),
+    'gt_ids': ('Q',),
     'hist_query': ('Q', 'H', 'C'),
     'hist_boxes': ('Q', 'H', '9'),
     'hist_valid': ('Q', 'H'),
     'future_motion': ('Q', 'F', '2'),
     'future_valid': ('Q', 'F'),
 }
-_INT_FIELDS = ('ids', 'age', 'misses', 'gt_index')
+_INT_FIELDS = ('ids', 'age', 'misses', 'gt_ids')
 _BOOL_FIELDS = ('hist_valid', 'future_valid')
 
 
@@ -53,7 +55,8 @@ class LaGSTrackInstances:
         ids: (Q,) int64 track ids; ``-1`` = not (yet) born.
         age: (Q,) int64 frames since the query started a track (0 for a fresh detection).
         misses: (Q,) int64 consecutive frames without a score above the tracker's threshold.
-        gt_index: (Q,) int64 ground-truth instance kept by the track during clip training; -1 = none.
+        gt_ids: (Q,) int64 ground-truth instance id kept by the query during clip training; ``NO_GT``
+            (0) = none.
         hist_query: (Q, H, C) past embeddings, oldest first; the last slot is the latest frame.
         hist_boxes: (Q, H, 9) the boxes of those frames, expressed in the current ego frame.
         hist_valid: (Q, H) bool, which history slots hold a real past frame.
@@ -70,7 +73,7 @@ class LaGSTrackInstances:
     ids: Tensor
     age: Tensor
     misses: Tensor
-    gt_index: Tensor
+    gt_ids: Tensor
     hist_query: Tensor
     hist_boxes: Tensor
     hist_valid: Tensor
@@ -134,13 +137,59 @@ class LaGSTrackInstances:
             ids=torch.full((num,), UNBORN_ID, **idx),
             age=torch.zeros(num, **idx),
             misses=torch.zeros(num, **idx),
-            gt_index=torch.full((num,), NO_GT, **idx),
+            gt_ids=torch.full((num,), NO_GT, **idx),
             hist_query=query.new_zeros(num, num_history, chans),
             hist_boxes=boxes.new_zeros(num, num_history, BOX_DIMS),
             hist_valid=torch.zeros(num, num_history, dtype=torch.bool, device=dev),
             future_motion=boxes.new_zeros(num, num_future, 2),
             future_valid=torch.zeros(num, num_future, dtype=torch.bool, device=dev),
         )
+
+    @classmethod
+    def from_decoded(
+        cls,
+        decoded: dict,
+        tracks: LaGSTrackInstances | None,
+        num_history: int = 3,
+        num_future: int = 8,
+    ) -> LaGSTrackInstances:
+        """The decoded queries of a batch-1 frame as track instances, propagated tracks first.
+
+        Args:
+            decoded: ``TrackOccDecoder.forward``'s result for one sample: ``inst_queries`` (1, Q, C),
+                ``inst_ref_points`` (1, Q, 3), ``num_track_queries`` Q_t and the last layer's
+                ``inst_boxes`` (1, Q, 10) codes and ``inst_cls_logits`` (1, Q, K).
+            tracks: the Q_t tracks that were propagated into the decoder (None: none); they keep
+                their ids, ages and buffers and take the decoded query, box and logits.
+            num_history / num_future: buffer sizes of the fresh detections (PF-Track: 3 / 8).
+        """
+        num_tracks = decoded['num_track_queries']
+        query, ref = decoded['inst_queries'][0], decoded['inst_ref_points'][0]
+        last = decoded['layers'][-1]
+        boxes = decode_boxes_3d(last['inst_boxes'][0].float())
+        logits = last['inst_cls_logits'][0].float()
+        dets = cls.from_detections(
+            query[num_tracks:],
+            ref[num_tracks:],
+            boxes[num_tracks:],
+            logits[num_tracks:],
+            num_history,
+            num_future,
+        )
+        if tracks is None:
+            return dets
+        if len(tracks) != num_tracks:
+            raise ValueError(
+                f'{len(tracks)} tracks were propagated but the decoder has {num_tracks} track queries'
+            )
+        decoded_tracks = tracks.replace(
+            query=query[:num_tracks],
+            ref_points=ref[:num_tracks],
+            boxes=boxes[:num_tracks],
+            cls_logits=logits[:num_tracks],
+            scores=logits[:num_tracks].sigmoid().amax(-1),
+        )
+        return cls.cat([decoded_tracks, dets])
 
     @classmethod
     def empty(

@@ -1,31 +1,19 @@
 """Explicit image-to-voxel lifting (Lift-Splat-Shoot), paper Sec. III-A, stage 3 of the design."""
 
-import copy
+from collections.abc import Mapping
 
 import torch
 from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor
 
+from ...structures import GridSpec
+from ..utils import inject_shared
 from .depth_bins import check_depth_bins, depth_bin_centres
 from .lss_geometry import as_matrix4, lss_frustum_points
 from .lss_voxel_pool import LSS_POOL_IMPLS, LSSPoolingPlan, build_pooling_plan, lss_voxel_pool
 
 FRAMES = ('lidar', 'ego')
-
-
-def _merge_shared(cfg: dict | None, default: dict, shared: dict, owner: str) -> dict:
-    """Copy of ``cfg`` (or ``default``) with the ``shared`` keys filled in; a conflicting value
-    in ``cfg`` raises, naming the key, so the bins of head, lifting and loss can never differ."""
-    out = copy.deepcopy(dict(default if cfg is None else cfg))
-    for key, value in shared.items():
-        if key in out and out[key] != value:
-            raise ValueError(
-                f'LSSViewTransformer: {owner}.{key}={out[key]!r} conflicts with the view '
-                f"transformer's {key}={value!r}; set it on the view transformer only"
-            )
-        out[key] = value
-    return out
 
 
 @MODELS.register_module()
@@ -52,30 +40,30 @@ class LSSViewTransformer(BaseModule):
     Bin layout (``depth_bins.py``): ``bin_mode='uniform'`` (default, the paper's) splits
     [``depth_min``, ``depth_max``) into ``num_bins`` equal bins (92 over [1, 45] m: 0.478 m);
     ``'lid'`` uses linear-increasing widths. The depth head and the depth loss get ``num_bins`` /
-    the layout from here.
+    the layout from here (``inject_shared``: a different value in their configs raises, so the bins
+    of head, lifting and loss can never differ).
 
     Args:
         in_channels: channels of the image feature map fed to the depth head (256).
         depth_head: config of the depth head (default ``LaGSDepthHead`` 256 hidden / 256 context).
         loss_depth: config of the depth loss (default ``LaGSDepthLoss``, weight 1.0).
         with_loss: build the depth loss (``False`` for inference-only models).
-        grid_min / grid_max: grid extent in metres, ``(-40, -40, -1)`` / ``(40, 40, 5.4)``.
-        voxel_size: voxel edges in metres (0.4); extent / size must be whole numbers.
+        grid: the voxel grid (``GridSpec`` or its config dict): range, voxel size and
+            ``(X, Y, Z)`` shape of the output volume.
         depth_min / depth_max / num_bins / bin_mode: the depth bins (1 m, 45 m, 92, 'uniform').
         downsample: stride of the feature map in augmented-image pixels (16).
-        frame: output frame, ``'lidar'`` (needs ``lidar2cam``) or ``'ego'`` (needs ``cam2ego``).
+        frame: which extrinsic moves camera points into the output frame: ``'lidar'`` (needs
+            ``lidar2cam``) or ``'ego'`` (needs ``cam2ego``).
         pool_impl: key of ``LSS_POOL_IMPLS`` (``'pytorch'``).
         pool_chunk_size: pseudo points per pooling chunk (memory ``chunk * C`` floats).
     """
 
     def __init__(
         self,
+        grid: GridSpec | Mapping,
         in_channels: int = 256,
         depth_head: dict | None = None,
         loss_depth: dict | None = None,
-        grid_min: tuple[float, float, float] = (-40.0, -40.0, -1.0),
-        grid_max: tuple[float, float, float] = (40.0, 40.0, 5.4),
-        voxel_size: tuple[float, float, float] = (0.4, 0.4, 0.4),
         depth_min: float = 1.0,
         depth_max: float = 45.0,
         num_bins: int = 92,
@@ -97,18 +85,7 @@ class LSSViewTransformer(BaseModule):
             )
         if int(downsample) != downsample or downsample < 1:
             raise ValueError(f'LSSViewTransformer: downsample must be a positive int, got {downsample}')
-        grid_shape = []
-        for axis, lo, hi, size in zip('xyz', grid_min, grid_max, voxel_size):
-            count = (hi - lo) / size if size > 0 else float('nan')
-            if not (count >= 1 and abs(count - round(count)) < 1e-6):
-                raise ValueError(
-                    f'LSSViewTransformer: grid {axis} range [{lo}, {hi}] is not a whole number '
-                    f'of voxels of size {size}'
-                )
-            grid_shape.append(round(count))
-        self.grid_min = tuple(float(v) for v in grid_min)
-        self.voxel_size = tuple(float(v) for v in voxel_size)
-        self.grid_shape = tuple(grid_shape)
+        self.grid = GridSpec.coerce(grid)
         self.downsample = int(downsample)
         self.frame = frame
         self.pool_impl = pool_impl
@@ -119,29 +96,25 @@ class LSSViewTransformer(BaseModule):
         # it to the device itself.
         self.depth_centres = depth_bin_centres(depth_min, depth_max, num_bins, bin_mode)
 
-        head_cfg = _merge_shared(
-            depth_head,
-            dict(type='LaGSDepthHead', mid_channels=256, context_channels=256),
-            dict(in_channels=in_channels, num_bins=num_bins),
-            'depth_head',
+        head_cfg = dict(mid_channels=256, context_channels=256) if depth_head is None else depth_head
+        self.depth_head = MODELS.build(
+            inject_shared(head_cfg, 'LaGSDepthHead', in_channels=in_channels, num_bins=num_bins)
         )
-        self.depth_head = MODELS.build(head_cfg)
         self.out_channels = self.depth_head.context_channels
         self.loss_depth = None
         if with_loss:
-            loss_cfg = _merge_shared(
-                loss_depth,
-                dict(type='LaGSDepthLoss', loss_weight=1.0),
-                dict(
+            loss_cfg = dict(loss_weight=1.0) if loss_depth is None else loss_depth
+            self.loss_depth = MODELS.build(
+                inject_shared(
+                    loss_cfg,
+                    'LaGSDepthLoss',
                     depth_min=depth_min,
                     depth_max=depth_max,
                     num_bins=num_bins,
                     bin_mode=bin_mode,
                     downsample=self.downsample,
-                ),
-                'loss_depth',
+                )
             )
-            self.loss_depth = MODELS.build(loss_cfg)
 
     def cam2frame(self, lidar2cam: Tensor | None = None, cam2ego: Tensor | None = None) -> Tensor:
         """Camera -> output frame transforms ``(B, N, 4, 4)`` float64 for the configured frame."""
@@ -184,7 +157,7 @@ class LSSViewTransformer(BaseModule):
     def build_plan(self, feat_size: tuple[int, int], **geometry: Tensor | None) -> LSSPoolingPlan:
         """Pooling indices for one batch of cameras; ``geometry`` as in :meth:`get_geometry`."""
         points = self.get_geometry(feat_size, **geometry)
-        return build_pooling_plan(points, self.grid_min, self.voxel_size, self.grid_shape)
+        return build_pooling_plan(points, self.grid.min, self.grid.voxel_size, self.grid.shape)
 
     def lift(self, depth: Tensor, context: Tensor, plan: LSSPoolingPlan) -> Tensor:
         """``depth (B, N, D, h, w)``, ``context (B, N, C, h, w)`` -> volume ``(B, C, X, Y, Z)``

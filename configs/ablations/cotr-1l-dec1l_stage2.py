@@ -1,0 +1,9 @@
+# Ablation: Decoder ablation: COTR 1-layer encoder with 1 decoder layer (prior work's depth);
+# stage 2 (3-frame clips, tracker + refiner) from ./cotr-1l-dec1l_stage1.py.
+_base_ = ['./cotr-1l-dec1l_stage1.py', '../_base_/models/lags_tracking.py']
+
+load_from = 'work_dirs/cotr-1l-dec1l_stage1/epoch_12.pth'
+# Stage 2 starts from the stage-1 checkpoint: only the refiner is new (it starts fresh).
+load_from_partial = dict(allow_missing=('refiner.',))
+model = {{_base_.lags_stage2_model}}
+train_dataloader = dict(dataset={{_base_.clip_train_dataset}})
