@@ -7,8 +7,10 @@ mmengine picks its device (it does so when first imported).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
+from collections.abc import Iterator
 
 # mmengine.config does not import torch, so --device can still take effect afterwards.
 from mmengine.config import DictAction
@@ -40,6 +42,12 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         help='number of GPUs (mim passes it); 0 means CPU. With --launcher none at most 1 is used',
+    )
+    parser.add_argument(
+        '--allow-partial-load',
+        action='store_true',
+        help='load a checkpoint whose keys or shapes do not all fit the model (each difference is '
+        'logged; mismatched tensors keep their initial values). Default: refuse it, listing them',
     )
 
 
@@ -73,7 +81,21 @@ def load_config(args: argparse.Namespace):
     if args.cfg_options:
         cfg.merge_from_dict(args.cfg_options)
     cfg.launcher = args.launcher
+    if getattr(args, 'allow_partial_load', False):
+        cfg.load_from_partial = dict(allow_all=True)
     return cfg
+
+
+@contextlib.contextmanager
+def exit_on_user_errors() -> Iterator[None]:
+    """Turns the errors that name their cause (non-finite training, a checkpoint that does not fit
+    or cannot be read) into ``SystemExit`` with that message, without a traceback."""
+    from lags.engine import CheckpointMismatchError, CheckpointReadError, LaGSNonFiniteError
+
+    try:
+        yield
+    except (LaGSNonFiniteError, CheckpointMismatchError, CheckpointReadError) as exc:
+        raise SystemExit(f'error: {exc}') from None
 
 
 def resolve_work_dir(cfg, args: argparse.Namespace) -> None:

@@ -2,6 +2,10 @@
 
 Tracking inference is sequential: the test dataloader of every config keeps each scene whole
 and in order on one rank, also under ``--launcher pytorch``.
+
+The checkpoint must fit the model exactly (keys and shapes; the config's ``load_from_partial``
+is for initialising training and is ignored here): scoring a model with untrained parts gives
+wrong numbers. ``--allow-partial-load`` scores it anyway, logging what did not fit.
 """
 
 from __future__ import annotations
@@ -11,7 +15,14 @@ import os.path as osp
 import sys
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
-from _cli import add_common_args, apply_device_args, build_runner, load_config, resolve_work_dir
+from _cli import (
+    add_common_args,
+    apply_device_args,
+    build_runner,
+    exit_on_user_errors,
+    load_config,
+    resolve_work_dir,
+)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -31,8 +42,11 @@ def main(argv: list[str] | None = None) -> None:
     cfg = load_config(args)
     resolve_work_dir(cfg, args)
     cfg.load_from = args.checkpoint
+    if not args.allow_partial_load:
+        cfg.load_from_partial = dict(allow_missing=(), allow_all=False)
     runner = build_runner(cfg)
-    metrics = runner.test()
+    with exit_on_user_errors():
+        metrics = runner.test()
     if args.out_metrics and runner.rank == 0:
         import json
         import os

@@ -12,7 +12,14 @@ import os.path as osp
 import sys
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
-from _cli import add_common_args, apply_device_args, build_runner, load_config, resolve_work_dir
+from _cli import (
+    add_common_args,
+    apply_device_args,
+    build_runner,
+    exit_on_user_errors,
+    load_config,
+    resolve_work_dir,
+)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -65,7 +72,8 @@ def main(argv: list[str] | None = None) -> None:
     apply_device_args(args)
     cfg = configure(load_config(args), args)
     runner = build_runner(cfg)
-    runner.train()
+    with exit_on_user_errors():
+        runner.train()
 
 
 if __name__ == '__main__':

@@ -1,8 +1,15 @@
-"""Training-engine glue: runner, checkpoint loading, bf16 optimiser wrapper, gloo exit."""
+"""Training-engine glue: runner, checkpoint loading, bf16 optimiser wrapper, non-finite guard, gloo exit."""
 
-from .checkpoint import load_local_checkpoint, register_checkpoint_loader
+from .checkpoint import (
+    CheckpointMismatchError,
+    CheckpointReadError,
+    load_local_checkpoint,
+    register_checkpoint_loader,
+)
 from .dist import init_dist_any_device, register_exit_grace
-from .optim_wrapper import LaGSBF16OptimWrapper
+from .hooks import LaGSNonFiniteGuardHook
+from .nonfinite import LaGSNonFiniteError
+from .optim_wrapper import LaGSBF16OptimWrapper, LaGSNonFiniteGuardMixin, guard_optim_wrapper
 from .param_scheduler import LaGSOneCycleLR
 from .runner import LaGSRunner
 
@@ -10,9 +17,15 @@ register_checkpoint_loader()
 register_exit_grace()
 
 __all__ = [
+    'CheckpointMismatchError',
+    'CheckpointReadError',
     'LaGSBF16OptimWrapper',
+    'LaGSNonFiniteError',
+    'LaGSNonFiniteGuardHook',
+    'LaGSNonFiniteGuardMixin',
     'LaGSOneCycleLR',
     'LaGSRunner',
+    'guard_optim_wrapper',
     'init_dist_any_device',
     'load_local_checkpoint',
     'register_checkpoint_loader',
