@@ -174,7 +174,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for seq_id, frames in data:
         for frame_idx, frame in enumerate(frames):
             start = time.perf_counter()
-            ours.update(seq_id, frame_idx, **frame)
+            ours.update(seq_id, frame_idx, **frame, frame_key=frame_idx)  # no tokens here
             timings['STQAccumulator.update'] += time.perf_counter() - start
             for name, baseline in baselines.items():
                 start = time.perf_counter()

@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             frames_pred = []
             for visible, info in zip(masks, frames):
                 sem, inst = load_prediction(
-                    prediction_path(folder, scene_token, info['token']), visible.shape
+                    prediction_path(folder, scene_token, info['token']), visible.shape, layout='ours'
                 )
                 frames_pred.append((np.where(visible, sem, free_label), np.where(visible, inst, 0)))
             rows.append((name, frames_pred))

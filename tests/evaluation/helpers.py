@@ -48,13 +48,18 @@ def random_frames(
 
 
 def accumulate(frames, **cfg):
-    """One STQAccumulator over ``frames``."""
+    """One STQAccumulator over ``frames`` (each frame's key is its token, :func:`frame_token`)."""
     from lags.evaluation.functional import STQAccumulator
 
     acc = STQAccumulator(**cfg)
     for frame in frames:
-        acc.update(*frame)
+        acc.update(*frame, frame_key=frame_token(*frame[:2]))
     return acc
+
+
+def frame_token(seq_id: str, frame_idx: int) -> str:
+    """The token the tests give frame ``frame_idx`` of ``seq_id`` (as an info file would)."""
+    return f'{seq_id}-{frame_idx:02d}'
 
 
 def assert_results_equal(actual: dict, expected: dict, rel: float = 1e-12) -> None:

@@ -4,18 +4,28 @@ accumulator does, and stops on a missing or malformed file, naming it."""
 from __future__ import annotations
 
 import importlib.util
+import io
 import json
 import os.path as osp
+import re
+import runpy
+import sys
 
 import mmengine
 import numpy as np
 import pytest
 import torch
 
-from lags.evaluation.functional import PredictionFileError, load_prediction, prediction_path, save_prediction
+from lags.evaluation.functional import (
+    PredictionFileError,
+    load_prediction,
+    prediction_path,
+    save_prediction,
+    stored_shape,
+)
 
 from ..conftest import REPO_ROOT
-from .helpers import accumulate, random_frames
+from .helpers import accumulate, assert_results_equal, random_frames
 
 
 def _load_tool(name):
@@ -23,6 +33,13 @@ def _load_tool(name):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def _npy_bytes(array):
+    """The bytes of a .npy file (what np.save writes) holding ``array``."""
+    buffer = io.BytesIO()
+    np.save(buffer, array)
+    return buffer.getvalue()
 
 
 @pytest.fixture(scope='module')
@@ -57,13 +74,25 @@ def dataset(tmp_path):
 
 def test_scores_like_the_accumulator_for_both_regions(tool, dataset, tmp_path):
     frames, pred_dir, ann_file = dataset
-    results = tool.evaluate(pred_dir, ann_file, regions=('visible', 'occupied'))
+    results = tool.evaluate(pred_dir, ann_file, regions=('visible', 'occupied'), layout='ours')
     for region in ('visible', 'occupied'):
         expected = accumulate(frames, region=region).compute()
         for key, value in expected.items():
             np.testing.assert_allclose(results[region][key], value, rtol=1e-12, err_msg=f'{region} {key}')
     out = tmp_path / 'metrics.json'
-    metrics = tool.main([str(pred_dir), '--ann-file', str(ann_file), '--region', 'both', '--out', str(out)])
+    metrics = tool.main(
+        [
+            str(pred_dir),
+            '--layout',
+            'ours',
+            '--ann-file',
+            str(ann_file),
+            '--region',
+            'both',
+            '--out',
+            str(out),
+        ]
+    )
     assert metrics['AQ'] == pytest.approx(100 * results['visible']['AQ'])
     assert metrics['AQ_occupied'] == pytest.approx(100 * results['occupied']['AQ'])
     assert json.loads(out.read_text())['STQ'] == pytest.approx(metrics['STQ'])
@@ -74,7 +103,7 @@ def test_a_missing_prediction_file_is_an_error_naming_it(tool, dataset):
     missing = prediction_path(pred_dir, 'scene-1', 'scene-1-02')
     missing.unlink()
     with pytest.raises(PredictionFileError, match=r'1 of 12 prediction files are missing: .*scene-1-02\.npz'):
-        tool.evaluate(pred_dir, ann_file)
+        tool.evaluate(pred_dir, ann_file, layout='ours')
 
 
 @pytest.mark.parametrize(
@@ -96,6 +125,8 @@ def test_a_missing_prediction_file_is_an_error_naming_it(tool, dataset):
             ),
             'pred_sem has class 40',
         ),
+        (lambda path: path.write_bytes(path.read_bytes()[:-40]), 'is not a readable .npz'),  # truncated
+        (lambda path: path.write_bytes(_npy_bytes(np.zeros(3))), 'holds a single .npy array'),
     ],
 )
 def test_a_malformed_prediction_file_is_an_error_naming_it(tool, dataset, corrupt, match):
@@ -103,7 +134,7 @@ def test_a_malformed_prediction_file_is_an_error_naming_it(tool, dataset, corrup
     path = prediction_path(pred_dir, 'scene-2', 'scene-2-01')
     corrupt(path)
     with pytest.raises(PredictionFileError, match=match) as info:
-        tool.evaluate(pred_dir, ann_file)
+        tool.evaluate(pred_dir, ann_file, layout='ours')
     assert str(path) in str(info.value)
 
 
@@ -114,9 +145,9 @@ def test_bad_infos_and_gt_are_named(tool, dataset, tmp_path):
     broken = tmp_path / 'broken.pkl'
     mmengine.dump(infos, str(broken))
     with pytest.raises(KeyError, match=r"info 3 \(scene-0-03\) lacks \['occ_path'\]"):
-        tool.evaluate(pred_dir, broken, data_root=tmp_path / 'data')
+        tool.evaluate(pred_dir, broken, data_root=tmp_path / 'data', layout='ours')
     with pytest.raises(FileNotFoundError, match='GT file .*labels.npz is missing'):
-        tool.evaluate(pred_dir, ann_file, data_root=tmp_path)
+        tool.evaluate(pred_dir, ann_file, data_root=tmp_path, layout='ours')
 
 
 def test_prediction_round_trip_keeps_values_and_dtypes(tmp_path):
@@ -125,11 +156,237 @@ def test_prediction_round_trip_keeps_values_and_dtypes(tmp_path):
     path = prediction_path(tmp_path, 'scene-x', 'tok')
     assert path == tmp_path / 'scene-x' / 'tok.npz'
     save_prediction(path, sem, inst)
-    loaded_sem, loaded_inst = load_prediction(path, (4, 3, 2))
+    loaded_sem, loaded_inst = load_prediction(path, (4, 3, 2), layout='ours')
     assert loaded_sem.dtype == np.uint8 and loaded_inst.dtype == np.int64
     np.testing.assert_array_equal(loaded_sem, sem.numpy())
     np.testing.assert_array_equal(loaded_inst, inst.numpy())
     with pytest.raises(PredictionFileError, match='missing'):
-        load_prediction(tmp_path / 'nope.npz')
+        load_prediction(tmp_path / 'nope.npz', layout='ours')
     with pytest.raises(ValueError, match='differ in shape'):
         save_prediction(path, sem, inst[:1])
+
+
+# ---------------------------------------------------------------- no frame counted twice
+def test_an_info_file_listing_a_frame_four_times_is_an_error_naming_frame_and_file(tool, dataset, tmp_path):
+    frames, pred_dir, ann_file = dataset
+    infos = mmengine.load(str(ann_file))
+    infos['data_list'] += [dict(infos['data_list'][5]) for _ in range(3)]  # scene-1-01 four times
+    repeated = tmp_path / 'data' / 'repeated.pkl'
+    mmengine.dump(infos, str(repeated))
+    with pytest.raises(
+        tool.InputFileError,
+        match=rf'info file {re.escape(str(repeated))} lists 1 frame\(s\) more than once.*'
+        r"frame 1 \(token 'scene-1-01'\) of scene 'scene-1' 4 times \(infos \[5, 12, 13, 14\]\)",
+    ):
+        tool.evaluate(pred_dir, repeated, layout='ours')
+    # One token at two positions, or two tokens at one position, is one frame listed twice too.
+    for changed in (dict(frame_idx=9), dict(token='scene-1-99')):
+        infos['data_list'] = infos['data_list'][:12] + [dict(infos['data_list'][5], **changed)]
+        mmengine.dump(infos, str(repeated))
+        with pytest.raises(tool.InputFileError, match=r"of scene 'scene-1' 2 times \(infos \[5, 12\]\)"):
+            tool.evaluate(pred_dir, repeated, layout='ours')
+
+
+def test_a_non_integer_frame_idx_is_named(tool, dataset, tmp_path):
+    frames, pred_dir, ann_file = dataset
+    infos = mmengine.load(str(ann_file))
+    infos['data_list'][2]['frame_idx'] = '2'
+    bad = tmp_path / 'data' / 'bad.pkl'
+    mmengine.dump(infos, str(bad))
+    with pytest.raises(tool.InputFileError, match=r"info 2 \(scene-0-02\) has frame_idx '2', not an integer"):
+        tool.evaluate(pred_dir, bad, layout='ours')
+
+
+# ---------------------------------------------------------------- unreadable info and GT files are named
+def test_an_info_file_that_is_not_a_pickle_is_named(tool, dataset, tmp_path):
+    frames, pred_dir, ann_file = dataset
+    bad = tmp_path / 'infos_val.pkl'
+    bad.write_bytes(b'this is not a pickle')
+    with pytest.raises(tool.InputFileError, match=rf'info file {re.escape(str(bad))} cannot be read'):
+        tool.evaluate(pred_dir, bad, layout='ours')
+    with pytest.raises(FileNotFoundError, match=r'info file .*absent\.pkl is missing'):
+        tool.evaluate(pred_dir, tmp_path / 'absent.pkl', layout='ours')
+    mmengine.dump(42, str(bad))
+    with pytest.raises(tool.InputFileError, match='expected a non-empty list of frame infos'):
+        tool.evaluate(pred_dir, bad, layout='ours')
+
+
+GRID = (6, 5, 4)
+
+
+@pytest.mark.parametrize(
+    'corrupt, error, match',
+    [
+        (
+            lambda path: path.write_bytes(b'PK\x03\x04 not really'),
+            'InputFileError',
+            'is not a readable .npz file',
+        ),
+        (lambda path: path.write_bytes(path.read_bytes()[:-40]), 'InputFileError', 'is not a readable .npz'),
+        (
+            lambda path: np.savez(path, semantics=np.zeros(GRID, np.uint8), instances=np.zeros(GRID, int)),
+            KeyError,
+            r"lacks \['mask_camera'\]",
+        ),
+        (
+            lambda path: np.savez(
+                path,
+                semantics=np.zeros((6, 5), np.uint8),
+                instances=np.zeros((6, 5)),
+                mask_camera=np.ones((6, 5)),
+            ),
+            'InputFileError',
+            r'semantics has shape \(6, 5\), expected an \[X, Y, Z\] grid',
+        ),
+        (
+            lambda path: np.savez(
+                path,
+                semantics=np.zeros(GRID, np.uint8),
+                instances=np.zeros((6, 5, 3), int),
+                mask_camera=np.ones(GRID, np.uint8),
+            ),
+            'InputFileError',
+            r'instances has shape \(6, 5, 3\), expected an \[X, Y, Z\] grid of the semantics '
+            r'shape \(6, 5, 4\)',
+        ),
+        (
+            lambda path: np.savez(
+                path,
+                semantics=np.zeros(GRID),
+                instances=np.zeros(GRID, int),
+                mask_camera=np.ones(GRID, np.uint8),
+            ),
+            'InputFileError',
+            'semantics has dtype float64',
+        ),
+    ],
+)
+def test_a_bad_gt_file_is_an_error_naming_it(tool, dataset, tmp_path, corrupt, error, match):
+    frames, pred_dir, ann_file = dataset
+    path = tmp_path / 'data' / 'occ3d_panoptic' / 'scene-2' / 'scene-2-01' / 'labels.npz'
+    corrupt(path)
+    error = getattr(tool, error) if isinstance(error, str) else error
+    with pytest.raises(error, match=match) as info:
+        tool.evaluate(pred_dir, ann_file, layout='ours')
+    assert str(path) in str(info.value)
+
+
+# ---------------------------------------------------------------- the stated layout
+def _write_plain(path, sem, inst):
+    """A prediction file without the layout marker (as the authors' release writes them)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, pano_sem=sem, pano_inst=inst)
+
+
+def test_official_layout_files_score_like_ours_and_a_wrong_layout_is_named(tool, dataset, tmp_path):
+    frames, pred_dir, ann_file = dataset
+    official, unmarked = tmp_path / 'official', tmp_path / 'unmarked'
+    for seq, t, _, _, ps, pi, _ in frames:
+        token = f'{seq}-{t:02d}'
+        _write_plain(prediction_path(official, seq, token), ps.astype(np.uint8).transpose(2, 1, 0), pi.T)
+        _write_plain(prediction_path(unmarked, seq, token), ps.astype(np.uint8), pi)
+    ours = tool.evaluate(pred_dir, ann_file, layout='ours')['visible']
+    assert_results_equal(tool.evaluate(official, ann_file, layout='official')['visible'], ours)
+    assert_results_equal(tool.evaluate(unmarked, ann_file, layout='ours')['visible'], ours)
+    # The release's files read as ours, and unmarked files of ours read as the release's.
+    with pytest.raises(
+        PredictionFileError,
+        match=r"scene-0-00\.npz: pano_sem has shape \(4, 5, 6\), expected \(6, 5, 4\) for layout 'ours' "
+        r'\(\[X, Y, Z\] of the grid \(6, 5, 4\)\)',
+    ):
+        tool.evaluate(official, ann_file, layout='ours')
+    with pytest.raises(
+        PredictionFileError,
+        match=r"pano_sem has shape \(6, 5, 4\), expected \(4, 5, 6\) for layout 'official' \(\[Z, Y, X\]",
+    ):
+        tool.evaluate(unmarked, ann_file, layout='official')
+    # Files of ours carry the marker: read as the release's layout, the marker names the mistake.
+    with pytest.raises(
+        PredictionFileError, match=r"records its 'layout' as 'XYZ', but it is read as layout 'official'"
+    ):
+        tool.evaluate(pred_dir, ann_file, layout='official')
+    with pytest.raises(ValueError, match='layout must be one of'):
+        tool.evaluate(pred_dir, ann_file, layout='zyx')
+
+
+def test_a_transposed_grid_with_x_equal_y_is_caught_by_the_marker(tmp_path):
+    rng = np.random.default_rng(0)
+    grid = (5, 5, 3)  # X == Y: a [Y, X, Z] array has the grid's shape
+    sem = rng.integers(0, 18, grid).astype(np.uint8)
+    inst = rng.integers(0, 2**40, grid)
+    transposed = tmp_path / 'yxz.npz'
+    np.savez(
+        transposed, pano_sem=sem.transpose(1, 0, 2), pano_inst=inst.transpose(1, 0, 2), layout=np.array('YXZ')
+    )
+    with pytest.raises(
+        PredictionFileError,
+        match=r"yxz\.npz records its 'layout' as 'YXZ', but it is read as layout 'ours' \(\[X, Y, Z\]\)",
+    ):
+        load_prediction(transposed, grid, layout='ours')
+    # A cube: our file has exactly the shape the release's layout expects; the marker catches it.
+    cube = tmp_path / 'cube.npz'
+    save_prediction(cube, np.zeros((4, 4, 4), np.uint8), np.zeros((4, 4, 4), int))
+    with pytest.raises(
+        PredictionFileError, match=r"cube\.npz records its 'layout' as 'XYZ'.*layout 'official'"
+    ):
+        load_prediction(cube, (4, 4, 4), layout='official')
+    junk = tmp_path / 'junk.npz'
+    np.savez(junk, pano_sem=sem, pano_inst=inst, layout=np.array(3))
+    with pytest.raises(PredictionFileError, match=r"junk\.npz records its 'layout' as array\(3\)"):
+        load_prediction(junk, grid, layout='ours')
+    # Without a marker nothing in a file can tell [Y, X, Z] from [X, Y, Z] when X == Y: the
+    # stated layout is trusted, never second-guessed from the shapes.
+    plain = tmp_path / 'plain.npz'
+    _write_plain(plain, sem.transpose(1, 0, 2), inst.transpose(1, 0, 2))
+    np.testing.assert_array_equal(load_prediction(plain, grid, layout='ours')[0], sem.transpose(1, 0, 2))
+
+
+def test_official_files_are_returned_in_grid_order(tmp_path):
+    rng = np.random.default_rng(1)
+    sem = rng.integers(0, 18, (4, 3, 2)).astype(np.uint8)
+    inst = rng.integers(0, 9, (4, 3, 2))
+    path = tmp_path / 'official.npz'
+    _write_plain(path, sem.transpose(2, 1, 0), inst.transpose(2, 1, 0))
+    for shape in ((4, 3, 2), None):
+        loaded_sem, loaded_inst = load_prediction(path, shape, layout='official')
+        np.testing.assert_array_equal(loaded_sem, sem)
+        np.testing.assert_array_equal(loaded_inst, inst)
+        assert loaded_sem.flags.c_contiguous and loaded_sem.dtype == np.uint8
+    with pytest.raises(TypeError, match='layout'):
+        load_prediction(path, (4, 3, 2))  # the layout must be stated
+
+
+def test_stored_shape_per_layout():
+    assert stored_shape((200, 100, 16), 'ours') == (200, 100, 16)
+    assert stored_shape((200, 100, 16), 'official') == (16, 100, 200)
+    with pytest.raises(ValueError, match='layout must be one of'):
+        stored_shape((2, 2, 2), 'YXZ')
+    with pytest.raises(ValueError, match=r'grid shape must be \[X, Y, Z\], got \(2, 2\)'):
+        stored_shape((2, 2), 'ours')
+
+
+def test_save_prediction_writes_the_marker_and_refuses_a_non_grid(tmp_path):
+    path = tmp_path / 'p.npz'
+    save_prediction(path, np.zeros((2, 3, 4), np.uint8), np.zeros((2, 3, 4), int))
+    with np.load(path) as data:
+        assert str(data['layout']) == 'XYZ'
+    with pytest.raises(ValueError, match=r'pano_sem must be an \[X, Y, Z\] grid, got shape \(6,\)'):
+        save_prediction(path, np.zeros(6, np.uint8), np.zeros(6, int))
+
+
+# ---------------------------------------------------------------- the command line
+def test_the_command_line_needs_the_layout_and_names_bad_files_without_a_traceback(
+    dataset, tmp_path, monkeypatch, capsys
+):
+    frames, pred_dir, ann_file = dataset
+    script = osp.join(REPO_ROOT, 'tools', 'eval_predictions.py')
+    monkeypatch.setattr(sys, 'argv', [script, str(pred_dir), '--ann-file', str(ann_file)])
+    with pytest.raises(SystemExit) as info:
+        runpy.run_path(script, run_name='__main__')
+    assert info.value.code == 2 and '--layout' in capsys.readouterr().err
+    bad = tmp_path / 'bad.pkl'
+    bad.write_bytes(b'not a pickle')
+    for ann, match in ((bad, 'cannot be read'), (tmp_path / 'absent.pkl', 'is missing')):
+        monkeypatch.setattr(sys, 'argv', [script, str(pred_dir), '--layout', 'ours', '--ann-file', str(ann)])
+        with pytest.raises(SystemExit, match=rf'^error: info file {re.escape(str(ann))} {match}'):
+            runpy.run_path(script, run_name='__main__')

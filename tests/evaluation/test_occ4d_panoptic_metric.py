@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import math
+import re
 from itertools import chain, zip_longest
 
 import numpy as np
@@ -130,7 +131,9 @@ def test_two_ranks_with_sampler_padding_merge_to_the_single_process_result():
     _assert_metrics_equal(ranks[0].compute_metrics(collected), single.compute_metrics(single.results))
     # Without dropping the padding, the duplicated frame is caught instead of counted twice.
     padded = _collect_results_like_mmengine([m.results for m in ranks], len(indices))
-    with pytest.raises(ValueError, match="frame 0 of scene 'scene-0' was scored twice"):
+    with pytest.raises(
+        ValueError, match=r"frame 0 \(token 'scene-0-tok0'\) of scene 'scene-0' was scored twice"
+    ):
         ranks[0].compute_metrics(padded)
 
 
@@ -175,7 +178,7 @@ def test_save_dir_writes_the_offline_format(tmp_path):
     metric = _metric(save_dir=str(tmp_path))
     metric.process({}, _samples(frames, as_tensor=True))
     for seq, t, _, _, ps, pi, _ in frames:
-        sem, inst = load_prediction(prediction_path(tmp_path, seq, f'{seq}-tok{t}'), ps.shape)
+        sem, inst = load_prediction(prediction_path(tmp_path, seq, f'{seq}-tok{t}'), ps.shape, layout='ours')
         np.testing.assert_array_equal(sem, ps)
         np.testing.assert_array_equal(inst, pi)
     sample = _samples(frames)[0]
@@ -193,3 +196,112 @@ def test_table_names_come_from_the_dataset_when_not_given():
     metric.dataset_meta = dict(classes=('only', 'two'))  # a mismatching list is not used
     assert metric.class_names == tuple(f'class_{i}' for i in range(6))
     assert Occ4DPanopticMetric().class_names[17] == 'free'  # nuScenes defaults
+
+
+# ---------------------------------------------------------------- frame identity (no frame twice)
+def test_a_sample_without_a_token_is_refused():
+    sample = _samples(random_frames(np.random.default_rng(6), num_sequences=1, num_frames=1))[0]
+    del sample['token']
+    with pytest.raises(KeyError, match='token or sample_idx'):
+        _metric().process({}, [sample])
+    sample['sample_idx'] = 12  # the other frame-token key will do
+    metric = _metric()
+    metric.process({}, [sample])
+    assert metric.results[0]['token'] == 12
+
+
+def test_a_frame_processed_twice_on_one_rank_is_an_error_naming_it():
+    frames = random_frames(np.random.default_rng(7), num_sequences=2, num_frames=2)
+    samples = _samples(frames)
+    metric = _metric()
+    metric.process({}, samples + [samples[2]])
+    with pytest.raises(
+        ValueError, match=r"frame 0 \(token 'scene-1-tok0'\) of scene 'scene-1' was scored twice"
+    ):
+        metric.compute_metrics(metric.results)
+    # Same token at another position: also the same frame.
+    relabelled = dict(samples[2], frame_idx=5)
+    metric = _metric()
+    metric.process({}, samples + [relabelled])
+    with pytest.raises(ValueError, match=r"frame 5 \(token 'scene-1-tok0'\).*first as frame 0"):
+        metric.compute_metrics(metric.results)
+
+
+def test_two_ranks_scoring_the_same_frame_is_caught_on_the_merge_path():
+    """A sampler that gives one frame to two ranks and none to another (not padding): the
+    collected records still hold the copy, and both the record check and STQAccumulator.merge
+    refuse it."""
+    frames = random_frames(np.random.default_rng(8), num_sequences=2, num_frames=2)  # 4 frames
+    samples = _samples(frames)
+    ranks = [_metric(), _metric()]
+    for rank, indices in enumerate(((0, 2), (2, 3))):  # sample 2 twice, sample 1 never
+        for index in indices:
+            ranks[rank].process({}, [samples[index]])
+    collected = _collect_results_like_mmengine([m.results for m in ranks], len(samples))
+    with pytest.raises(
+        ValueError, match=r"frame 0 \(token 'scene-1-tok0'\) of scene 'scene-1' was scored twice"
+    ):
+        ranks[0].compute_metrics(collected)
+    # The accumulators' own merge check (what remains if the records were merged directly).
+    with pytest.raises(ValueError, match=r"cannot merge: 1 frame\(s\).*frame 0 of sequence 'scene-1'"):
+        acc = metric_module.STQAccumulator(**SMALL_CFG)
+        for record in collected:
+            acc.merge(metric_module.STQAccumulator.from_state_dict(record['states']['visible']))
+
+
+def test_tensor_metainfo_identifies_frames_by_value():
+    frames = random_frames(np.random.default_rng(9), num_sequences=1, num_frames=2)
+    samples = _samples(frames)
+    samples[1] = dict(samples[1], frame_idx=torch.tensor(0), token=np.str_(samples[0]['token']))
+    metric = _metric()
+    metric.process({}, samples)
+    assert metric.results[1]['frame_idx'] == 0 and type(metric.results[1]['frame_idx']) is int
+    with pytest.raises(ValueError, match='scored twice'):
+        metric.compute_metrics(metric.results)
+
+
+def test_evaluate_raises_a_frame_scored_twice_and_clears_the_results():
+    frames = random_frames(np.random.default_rng(10), num_sequences=1, num_frames=2)
+    samples = _samples(frames)
+    metric = _metric()
+    metric.process({}, samples + [samples[0]])
+    with pytest.raises(
+        ValueError, match=r"frame 0 \(token 'scene-0-tok0'\) of scene 'scene-0' was scored twice"
+    ):
+        metric.evaluate(len(samples) + 1)
+    assert metric.results == []
+    metric.process({}, samples)  # the metric is usable again
+    assert not math.isnan(metric.evaluate(len(samples))['occ4d/AQ'])
+
+
+def test_every_rank_raises_when_rank_0_finds_a_frame_scored_twice(monkeypatch):
+    """mmengine computes on rank 0 and broadcasts: the other ranks must raise rank 0's error
+    rather than wait in the broadcast for a result that never comes."""
+    from mmengine.evaluator import metric as base_module
+
+    message = "frame 0 (token 't') of scene 's' was scored twice"
+    sent = {}
+
+    def broadcast_from_rank_0(objects):
+        sent['before'] = list(objects)
+        objects[0] = {f'occ4d/{metric_module.ERROR_KEY}': ('ValueError', message)}
+
+    monkeypatch.setattr(base_module, 'is_main_process', lambda: False)
+    monkeypatch.setattr(base_module, 'collect_results', lambda *args, **kwargs: None)
+    monkeypatch.setattr(base_module, 'broadcast_object_list', broadcast_from_rank_0)
+    metric = _metric()
+    metric.process({}, _samples(random_frames(np.random.default_rng(11), num_sequences=1, num_frames=1)))
+    with pytest.raises(ValueError, match=re.escape(f'on rank 0: {message}')):
+        metric.evaluate(1)
+    assert sent['before'] == [None]  # this rank computed nothing itself
+    # Rank 0's side: its compute_metrics error goes into the broadcast, then it raises it too.
+    monkeypatch.setattr(base_module, 'is_main_process', lambda: True)
+    monkeypatch.setattr(base_module, 'collect_results', lambda results, size, *args, **kwargs: results * 2)
+    monkeypatch.setattr(
+        base_module, 'broadcast_object_list', lambda objects: sent.update(rank0=list(objects))
+    )
+    metric.process({}, _samples(random_frames(np.random.default_rng(11), num_sequences=1, num_frames=1)))
+    with pytest.raises(ValueError, match='was scored twice'):
+        metric.evaluate(2)
+    ((kind, text),) = sent['rank0'][0].values()
+    assert kind == 'ValueError' and 'was scored twice' in text

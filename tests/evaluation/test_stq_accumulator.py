@@ -1,4 +1,4 @@
-"""STQAccumulator: METRICS.md's oracle values, hand-computed cases, invariances, and agreement
+"""STQAccumulator: the reference values of docs/metrics.md, hand-computed cases, invariances, and agreement
 with a deliberately simple per-voxel reference written with plain Python dictionaries."""
 
 from __future__ import annotations
@@ -25,13 +25,13 @@ def _single_frame(gt_sem, gt_inst, pred_sem, pred_inst, mask=None, shape=None, *
         arrays = [a.reshape(shape) for a in arrays]
         mask = mask.reshape(shape)
     acc = STQAccumulator(**cfg)
-    acc.update('scene', 0, *arrays, mask)
+    acc.update('scene', 0, *arrays, mask, frame_key='tok')
     return acc.compute()
 
 
 # ---------------------------------------------------------------- the plain reference
 def reference_metrics(frames, num_classes, free_label, thing_classes, ignore_label, region):
-    """Per-voxel loops and dicts, straight from METRICS.md (slow, obviously right)."""
+    """Per-voxel loops and dicts, straight from docs/metrics.md (slow, obviously right)."""
     confusion = defaultdict(int)
     tube_gt, tube_pred, tube_inter = defaultdict(int), defaultdict(int), defaultdict(int)
     single_gt, single_pred, single_inter = defaultdict(int), defaultdict(int), defaultdict(int)
@@ -100,7 +100,7 @@ def reference_metrics(frames, num_classes, free_label, thing_classes, ignore_lab
     )
 
 
-# ---------------------------------------------------------------- oracle values (METRICS.md)
+# ---------------------------------------------------------------- oracle values (docs/metrics.md)
 @pytest.mark.parametrize(
     'pred_ids, expected_aq',
     [
@@ -150,13 +150,19 @@ def test_hand_computed_miou_things_stuff_and_geometry():
 def test_tubes_span_frames_but_single_frame_instances_do_not():
     # One GT object over two frames, predicted perfectly per frame but with a new id in frame 1.
     acc = STQAccumulator()
-    acc.update('s', 0, np.full(2, CAR), np.full(2, 7), np.full(2, CAR), np.full(2, 5), np.ones(2, bool))
-    acc.update('s', 1, np.full(2, CAR), np.full(2, 7), np.full(2, CAR), np.full(2, 6), np.ones(2, bool))
+    acc.update(
+        's', 0, np.full(2, CAR), np.full(2, 7), np.full(2, CAR), np.full(2, 5), np.ones(2, bool), frame_key=0
+    )
+    acc.update(
+        's', 1, np.full(2, CAR), np.full(2, 7), np.full(2, CAR), np.full(2, 6), np.ones(2, bool), frame_key=1
+    )
     res = acc.compute()
     assert res['AQ'] == pytest.approx(0.5)  # |g| = 4: (2 * 2/4 + 2 * 2/4) / 4
     assert res['AQ_1'] == 1.0
     # The same ids in another sequence are another object.
-    acc.update('t', 0, np.full(2, CAR), np.full(2, 7), np.full(2, CAR), np.full(2, 5), np.ones(2, bool))
+    acc.update(
+        't', 0, np.full(2, CAR), np.full(2, 7), np.full(2, CAR), np.full(2, 5), np.ones(2, bool), frame_key=0
+    )
     assert acc.compute()['AQ'] == pytest.approx((0.5 + 1.0) / 2)
 
 
@@ -174,8 +180,8 @@ def test_a_frame_with_nothing_visible_or_no_voxels_changes_nothing():
     acc = accumulate(frames, **SMALL_CFG)
     before = acc.compute()
     seq, _, gs, gi, ps, pi, m = frames[0]
-    acc.update(seq, 7, gs, gi, ps, pi, np.zeros_like(m))
-    acc.update(seq, 8, *(np.zeros(0, int) for _ in range(5)))
+    acc.update(seq, 7, gs, gi, ps, pi, np.zeros_like(m), frame_key='t7')
+    acc.update(seq, 8, *(np.zeros(0, int) for _ in range(5)), frame_key='t8')
     assert_results_equal(acc.compute(), before)
     assert acc.num_frames == 4
 
@@ -304,7 +310,7 @@ def _args(n=4, **override):
 )
 def test_bad_frames_raise_naming_the_input(override, error, match):
     with pytest.raises(error, match=match) as info:
-        STQAccumulator().update('scene-9', 3, **_args(**override))
+        STQAccumulator().update('scene-9', 3, **_args(**override), frame_key='tok3')
     assert "frame 3 of sequence 'scene-9'" in str(info.value)
 
 
@@ -332,3 +338,115 @@ def test_merge_refuses_other_settings():
         STQAccumulator().merge(STQAccumulator(region='occupied'))
     with pytest.raises(TypeError, match='STQAccumulator'):
         STQAccumulator().merge({})
+
+
+# ---------------------------------------------------------------- frame identity (no frame twice)
+def _oracle_frame():
+    """docs/metrics.md's [1, 1, 2, 2, 2] case: one GT car of 5 voxels, split over two tracks; AQ 0.52."""
+    return np.full(5, CAR), np.ones(5, int), np.full(5, CAR), np.array([1, 1, 2, 2, 2]), np.ones(5, bool)
+
+
+def test_updating_the_same_frame_twice_is_an_error_naming_it_and_changes_nothing():
+    acc = STQAccumulator()
+    acc.update('scene-1', 3, *_oracle_frame(), frame_key='tok-3')
+    assert acc.compute()['AQ'] == pytest.approx(0.52)
+    with pytest.raises(
+        ValueError, match=r"frame 3 of sequence 'scene-1' \(frame_key 'tok-3'\) was already added"
+    ):
+        acc.update('scene-1', 3, *_oracle_frame(), frame_key='tok-3')
+    # The same position under another token, or the same token at another position, is the same
+    # frame listed twice too.
+    with pytest.raises(
+        ValueError, match=r"frame 3 .*'other-token'.* already added \(as frame 3 with frame_key 'tok-3'\)"
+    ):
+        acc.update('scene-1', 3, *_oracle_frame(), frame_key='other-token')
+    with pytest.raises(ValueError, match=r"frame 9 .* already added \(as frame 3 with frame_key 'tok-3'\)"):
+        acc.update('scene-1', 9, *_oracle_frame(), frame_key='tok-3')
+    assert acc.num_frames == 1 and acc.frames == (('scene-1', 3, 'tok-3'),)
+    assert acc.compute()['AQ'] == pytest.approx(0.52)
+    # Index and key are per sequence: the same ones in another sequence are another frame.
+    acc.update('scene-2', 3, *_oracle_frame(), frame_key='tok-3')
+    assert acc.num_frames == 2
+
+
+def test_a_rejected_frame_is_not_held():
+    acc = STQAccumulator()
+    bad = list(_oracle_frame())
+    bad[2] = np.full(5, 99)  # pred_sem out of range
+    with pytest.raises(ValueError, match='pred_sem has class 99'):
+        acc.update('s', 0, *bad, frame_key='t0')
+    acc.update('s', 0, *_oracle_frame(), frame_key='t0')  # not "already added"
+    assert acc.frames == (('s', 0, 't0'),)
+
+
+def test_frame_keys_are_compared_by_value():
+    acc = STQAccumulator()
+    acc.update(np.str_('s'), np.int64(0), *_oracle_frame(), frame_key=torch.tensor(7))
+    assert acc.frames == (('s', 0, 7),)
+    with pytest.raises(ValueError, match='already added'):
+        acc.update('s', 1, *_oracle_frame(), frame_key=np.int32(7))
+
+
+@pytest.mark.parametrize(
+    'frame_key, match',
+    [([1], 'frame_key must be hashable'), (np.zeros(2), 'shape')],
+)
+def test_bad_frame_keys_raise(frame_key, match):
+    with pytest.raises(TypeError, match=match):
+        STQAccumulator().update('s', 0, *_oracle_frame(), frame_key=frame_key)
+
+
+def test_without_a_frame_key_the_frame_index_identifies_the_frame():
+    acc = STQAccumulator()
+    acc.update('s', 0, *_oracle_frame())  # the contract's positional call
+    with pytest.raises(ValueError, match="frame 0 of sequence 's' .*was already added"):
+        acc.update('s', 0, *_oracle_frame())
+    acc.update('s', 1, *_oracle_frame())
+    acc.update('t', 0, *_oracle_frame())
+    assert acc.num_frames == 3
+
+
+def test_merging_accumulators_that_share_a_frame_is_an_error_naming_it():
+    frames = random_frames(np.random.default_rng(11), num_sequences=2, num_frames=3)
+    first = accumulate(frames[:4], **SMALL_CFG)
+    second = accumulate(frames[3:], **SMALL_CFG)  # frames[3] is in both
+    before = first.compute()
+    with pytest.raises(
+        ValueError,
+        match=r"cannot merge: 1 frame\(s\) are held by both .*frame 0 of sequence 'scene-1' "
+        r"\(frame_key 'scene-1-00'\)",
+    ):
+        first.merge(second)
+    assert first.num_frames == 4  # nothing merged
+    assert_results_equal(first.compute(), before)
+    with pytest.raises(ValueError, match=r'4 frame\(s\) are held by both'):
+        first.merge(first)
+    # Disjoint frames of one sequence still merge (a sequence split over ranks).
+    assert first.merge(accumulate(frames[4:], **SMALL_CFG)).num_frames == len(frames)
+
+
+def test_merge_names_at_most_a_few_shared_frames():
+    from lags.evaluation.functional.stq import MAX_NAMED_FRAMES
+
+    frames = random_frames(np.random.default_rng(12), num_sequences=2, num_frames=4)
+    acc = accumulate(frames, **SMALL_CFG)
+    with pytest.raises(ValueError, match=r'8 frame\(s\).* \.\.\.$') as info:
+        acc.merge(accumulate(frames, **SMALL_CFG))
+    assert str(info.value).count('(ours: frame') == MAX_NAMED_FRAMES
+
+
+def test_state_dict_keeps_the_frames_and_rejects_a_state_that_lists_one_twice():
+    frames = random_frames(np.random.default_rng(13), num_sequences=1, num_frames=2)
+    acc = accumulate(frames, **SMALL_CFG)
+    state = pickle.loads(pickle.dumps(acc.state_dict()))
+    restored = STQAccumulator.from_state_dict(state)
+    assert restored.frames == acc.frames == (('scene-0', 0, 'scene-0-00'), ('scene-0', 1, 'scene-0-01'))
+    with pytest.raises(ValueError, match=r'cannot merge: 2 frame\(s\) are held by both'):
+        restored.merge(STQAccumulator.from_state_dict(state))
+    doubled = dict(state, frames=state['frames'] * 2, num_frames=4)
+    with pytest.raises(ValueError, match=r"frame 0 of sequence 'scene-0' .* already added"):
+        STQAccumulator.from_state_dict(doubled)
+    with pytest.raises(ValueError, match='num_frames=3 but lists 2 frames'):
+        STQAccumulator.from_state_dict(dict(state, num_frames=3))
+    with pytest.raises(KeyError, match='frames'):
+        STQAccumulator.from_state_dict({k: v for k, v in state.items() if k != 'frames'})

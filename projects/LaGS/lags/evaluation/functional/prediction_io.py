@@ -1,13 +1,24 @@
 """Prediction files for offline evaluation: ``<pred_dir>/<scene>/<token>.npz``.
 
 Each file holds ``pano_sem`` (class per voxel) and ``pano_inst`` (track id per voxel, 0 = none,
-consistent within the scene), integer arrays of the GT grid's shape ([X, Y, Z], 200x200x16 on
-Occ3D). Written by ``Occ4DPanopticMetric(save_dir=...)``, read by ``tools/eval_predictions.py``.
+consistent within the scene), integer arrays over the GT grid. Written by
+``Occ4DPanopticMetric(save_dir=...)``, read by ``tools/eval_predictions.py``.
+
+The axis order of the stored arrays is a *layout*, which the reader must be told (it is never
+guessed from the shapes: with X == Y a transposed grid has the right shape):
+
+- ``'ours'``: [X, Y, Z], the GT grid's order (200 x 200 x 16 on Occ3D). Files we write also carry
+  a marker key ``layout`` holding the axis string ``'XYZ'``.
+- ``'official'``: [Z, Y, X], the order of the authors' release (no marker).
+
+A file with a marker is read only under the layout it names, so a file whose writer recorded
+another axis order is caught even where the shapes cannot tell (X == Y, or a cube).
 """
 
 from __future__ import annotations
 
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +26,13 @@ import torch
 
 PRED_SEM_KEY = 'pano_sem'
 PRED_INST_KEY = 'pano_inst'
+#: The optional marker key: a 0-d string array naming the stored axis order, e.g. 'XYZ'.
+LAYOUT_KEY = 'layout'
+#: Grid axes in the order of the GT grid (what the reader returns, whatever the stored layout).
+GRID_AXES = 'XYZ'
+#: Stored axis order of each layout the reader can be told.
+LAYOUT_AXES = {'ours': 'XYZ', 'official': 'ZYX'}
+LAYOUTS = tuple(LAYOUT_AXES)
 
 
 class PredictionFileError(ValueError):
@@ -24,6 +42,30 @@ class PredictionFileError(ValueError):
 def prediction_path(pred_dir: str | Path, scene: object, token: object) -> Path:
     """``<pred_dir>/<scene>/<token>.npz``."""
     return Path(pred_dir) / str(scene) / f'{token}.npz'
+
+
+def _axes_text(axes: str) -> str:
+    """'ZYX' -> '[Z, Y, X]'."""
+    return '[' + ', '.join(axes) + ']'
+
+
+def stored_shape(grid_shape: tuple[int, ...], layout: str) -> tuple[int, ...]:
+    """The shape a file of ``layout`` stores for a grid of ``grid_shape`` ([X, Y, Z]).
+
+    Raises:
+        ValueError: an unknown layout or a grid that is not 3-D.
+    """
+    axes = _layout_axes(layout)
+    grid_shape = tuple(int(n) for n in grid_shape)
+    if len(grid_shape) != len(GRID_AXES):
+        raise ValueError(f'the grid shape must be {_axes_text(GRID_AXES)}, got {grid_shape}')
+    return tuple(grid_shape[GRID_AXES.index(axis)] for axis in axes)
+
+
+def _layout_axes(layout: str) -> str:
+    if layout not in LAYOUT_AXES:
+        raise ValueError(f'layout must be one of {LAYOUTS}, got {layout!r}')
+    return LAYOUT_AXES[layout]
 
 
 def _as_integer_array(name: str, value: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -38,7 +80,8 @@ def _as_integer_array(name: str, value: np.ndarray | torch.Tensor) -> np.ndarray
 def save_prediction(
     path: str | Path, pano_sem: np.ndarray | torch.Tensor, pano_inst: np.ndarray | torch.Tensor
 ) -> None:
-    """Writes one frame's prediction (compressed .npz; the arrays keep their dtypes).
+    """Writes one frame's prediction in layout ``'ours'`` with its marker (compressed .npz; the
+    arrays keep their dtypes).
 
     Args:
         path: the .npz file (parent folders are created).
@@ -49,46 +92,78 @@ def save_prediction(
     inst = _as_integer_array(PRED_INST_KEY, pano_inst)
     if sem.shape != inst.shape:
         raise ValueError(f'{PRED_SEM_KEY} {sem.shape} and {PRED_INST_KEY} {inst.shape} differ in shape')
+    if sem.ndim != len(GRID_AXES):
+        raise ValueError(f'{PRED_SEM_KEY} must be an {_axes_text(GRID_AXES)} grid, got shape {sem.shape}')
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, **{PRED_SEM_KEY: sem, PRED_INST_KEY: inst})
+    marker = np.array(LAYOUT_AXES['ours'])
+    np.savez_compressed(path, **{PRED_SEM_KEY: sem, PRED_INST_KEY: inst, LAYOUT_KEY: marker})
 
 
-def load_prediction(path: str | Path, shape: tuple[int, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def load_prediction(
+    path: str | Path, shape: tuple[int, ...] | None = None, *, layout: str
+) -> tuple[np.ndarray, np.ndarray]:
     """Reads one prediction file, rejecting anything that could not be scored.
 
     Args:
         path: the .npz file.
-        shape: the expected grid shape (the GT's), or None to accept any equal shapes.
+        shape: the GT grid's shape (X, Y, Z); the stored arrays must have its shape in ``layout``
+            (see :func:`stored_shape`). None accepts any 3-D shape (both arrays equal).
+        layout: keyword only, required: ``'ours'`` ([X, Y, Z]) or ``'official'`` ([Z, Y, X]), the
+            axis order the file stores. Never guessed; a file's ``layout`` marker, when present,
+            must name the same order.
 
     Returns:
-        (pano_sem, pano_inst), integer arrays of the same shape.
+        (pano_sem, pano_inst), integer arrays in [X, Y, Z] order whatever the stored layout.
 
     Raises:
+        ValueError: an unknown ``layout``.
         PredictionFileError: naming the file, when it is missing, not a readable .npz, lacks a key,
-            holds non-integer data or has the wrong shape.
+            holds non-integer data, has a marker of another layout, or has the wrong shape (the
+            message gives the layout, the expected and the found shape).
     """
+    axes = _layout_axes(layout)
+    expected = None if shape is None else stored_shape(shape, layout)
     path = Path(path)
     if not path.is_file():
         raise PredictionFileError(f'prediction file {path} is missing')
     try:
-        with np.load(path, allow_pickle=False) as data:
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise PredictionFileError(
+                f'prediction file {path} holds a single .npy array, not an .npz archive'
+            )
+        with data:
             missing = [k for k in (PRED_SEM_KEY, PRED_INST_KEY) if k not in data.files]
             if missing:
                 raise PredictionFileError(
                     f'prediction file {path} lacks {missing} (it has {sorted(data.files)})'
                 )
             arrays = [data[PRED_SEM_KEY], data[PRED_INST_KEY]]
+            marker = data[LAYOUT_KEY] if LAYOUT_KEY in data.files else None
     except PredictionFileError:
         raise
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
         raise PredictionFileError(f'prediction file {path} is not a readable .npz file: {error}') from error
+    if marker is not None:
+        recorded = str(marker[()]) if marker.dtype.kind == 'U' and marker.ndim == 0 else None
+        if recorded != axes:
+            raise PredictionFileError(
+                f'prediction file {path} records its {LAYOUT_KEY!r} as '
+                f'{recorded if recorded is not None else marker!r}, but it is read as layout '
+                f'{layout!r} ({_axes_text(axes)}): the arrays would be scored transposed'
+            )
     for name, array in zip((PRED_SEM_KEY, PRED_INST_KEY), arrays):
         if array.dtype.kind not in 'iu':
             raise PredictionFileError(f'prediction file {path}: {name} has dtype {array.dtype}, not integer')
-        expected = arrays[0].shape if shape is None else tuple(shape)
-        if array.shape != expected:
+        wanted = arrays[0].shape if expected is None else expected
+        if array.shape != wanted or array.ndim != len(axes):
             raise PredictionFileError(
-                f'prediction file {path}: {name} has shape {array.shape}, expected {expected}'
+                f'prediction file {path}: {name} has shape {array.shape}, expected '
+                f'{wanted if len(wanted) == len(axes) else "a 3-D grid"} for layout {layout!r} '
+                f'({_axes_text(axes)}' + ('' if shape is None else f' of the grid {tuple(shape)}') + ')'
             )
+    to_grid = [axes.index(axis) for axis in GRID_AXES]  # stored axis of each grid axis
+    if to_grid != list(range(len(axes))):
+        arrays = [np.ascontiguousarray(array.transpose(to_grid)) for array in arrays]
     return arrays[0], arrays[1]

@@ -1,15 +1,18 @@
 """Streaming STQ / AQ / AQ_1 / mIoU / IoU for 4D panoptic occupancy tracking.
 
-Definitions: ``shared/spec/METRICS.md`` (the paper's section "Evaluation Metrics"). deeplab2 has
+Definitions: ``docs/metrics.md`` (the paper's section "Evaluation Metrics"). deeplab2 has
 STQ for 2D video panoptic segmentation, but not the occupancy conventions this benchmark needs (the
 visible region, free space, the TrackOcc "occupied" variant, AQ_1), nor a streaming update that is
 fast on 640,000 voxels a frame, so the accumulator is written here.
 
-State (memory independent of the number of frames):
+State (no voxel data; a few bytes per frame):
 - one confusion matrix (num_classes x num_classes) over the scored region of every frame;
 - per sequence, sparse counts |g| (GT tube sizes), |p| (predicted tube sizes) and |g n p|;
 - for AQ_1 (every frame its own tubes), the finished per-frame sum and number of GT tubes, since a
-  frame is never split between two accumulators.
+  frame is never split between two accumulators;
+- the identity of every frame added, (sequence, frame index) and (sequence, frame key), so that a
+  frame added twice -- by :meth:`STQAccumulator.update` or by :meth:`STQAccumulator.merge` -- is an
+  error instead of a silently skewed score.
 """
 
 from __future__ import annotations
@@ -36,6 +39,10 @@ _INT64_MAX = np.iinfo(np.int64).max
 
 #: Keys of :meth:`STQAccumulator.compute`'s result that are scalars.
 SCALAR_KEYS = ('STQ', 'AQ', 'STQ_1', 'AQ_1', 'mIoU', 'mIoU_things', 'mIoU_stuff', 'IoU')
+
+#: How many of the frames two accumulators both hold a :meth:`STQAccumulator.merge` error names
+#: (the count is always given; a long list would bury the message).
+MAX_NAMED_FRAMES = 5
 
 
 @dataclass
@@ -71,6 +78,22 @@ class _SequenceCounts:
                 table[key] = get(key, 0) + count
 
 
+def _as_key(name: str, value: Any) -> Hashable:
+    """A hashable frame / sequence identifier; one-element tensors and numpy scalars become Python
+    values (a tensor hashes by identity, so two equal tensors would never be seen as one frame)."""
+    if isinstance(value, torch.Tensor | np.ndarray):
+        if math.prod(value.shape) != 1:
+            raise TypeError(f'{name} must be a hashable scalar, got an array of shape {tuple(value.shape)}')
+        value = value.item()
+    elif isinstance(value, np.generic):
+        value = value.item()
+    if value is None:
+        raise TypeError(f'{name} must name the frame (e.g. its sample token), got None')
+    if not isinstance(value, Hashable):
+        raise TypeError(f'{name} must be hashable, got {type(value).__name__}')
+    return value
+
+
 def _to_numpy(name: str, value: Any) -> np.ndarray:
     if isinstance(value, torch.Tensor):
         value = value.detach().cpu().numpy()
@@ -80,6 +103,11 @@ def _to_numpy(name: str, value: Any) -> np.ndarray:
     if array.dtype.kind == 'b' and name != 'mask':
         raise TypeError(f'{name} must hold integers, got dtype bool')
     return array
+
+
+def _describe(seq_id: Hashable, frame_idx: int, frame_key: Hashable) -> str:
+    """How errors name a frame."""
+    return f'frame {frame_idx} of sequence {seq_id!r} (frame_key {frame_key!r})'
 
 
 class STQAccumulator:
@@ -93,11 +121,15 @@ class STQAccumulator:
         region: ``'visible'`` (corrected metric, default) or ``'occupied'`` (TrackOcc legacy:
             also drops voxels whose GT is free, which hides false positives in free space).
 
+    A frame is identified by (sequence, frame index) and by (sequence, frame key): adding a frame
+    that either identifies again (in :meth:`update`, :meth:`merge` or :meth:`from_state_dict`) is a
+    ``ValueError`` naming it, since a frame counted twice skews every score.
+
     Example::
 
         acc = STQAccumulator()
-        acc.update(scene, frame_idx, gt_sem, gt_inst, pred_sem, pred_inst, mask)  # per frame
-        acc.merge(other)          # over disjoint frames (e.g. another rank)
+        acc.update(scene, frame_idx, gt_sem, gt_inst, pred_sem, pred_inst, mask, frame_key=token)
+        acc.merge(other)          # over disjoint frames (e.g. another rank); a shared frame raises
         res = acc.compute()       # floats in [0, 1], NaN where undefined
     """
 
@@ -138,7 +170,9 @@ class STQAccumulator:
         self._sequences: dict[Hashable, _SequenceCounts] = {}
         self._aq1_sum = 0.0
         self._aq1_tubes = 0
-        self.num_frames = 0
+        # Every frame held: (seq_id, frame_idx) -> frame_key and (seq_id, frame_key) -> frame_idx.
+        self._key_of: dict[tuple[Hashable, int], Hashable] = {}
+        self._index_of: dict[tuple[Hashable, Hashable], int] = {}
 
     # ------------------------------------------------------------------ configuration
     @property
@@ -152,6 +186,40 @@ class STQAccumulator:
             region=self.region,
         )
 
+    @property
+    def num_frames(self) -> int:
+        """How many frames have been added (directly or by merging)."""
+        return len(self._key_of)
+
+    @property
+    def frames(self) -> tuple[tuple[Hashable, int, Hashable], ...]:
+        """(seq_id, frame_idx, frame_key) of every frame held, in the order they were added."""
+        return tuple((seq_id, frame_idx, key) for (seq_id, frame_idx), key in self._key_of.items())
+
+    # ------------------------------------------------------------------ frame identity
+    def _held_as(self, seq_id: Hashable, frame_idx: int, frame_key: Hashable) -> tuple | None:
+        """The (frame_idx, frame_key) of a held frame with the same index or key, else None."""
+        if (seq_id, frame_idx) in self._key_of:
+            return frame_idx, self._key_of[seq_id, frame_idx]
+        if (seq_id, frame_key) in self._index_of:
+            return self._index_of[seq_id, frame_key], frame_key
+        return None
+
+    def _check_new(self, seq_id: Hashable, frame_idx: int, frame_key: Hashable) -> None:
+        """A ValueError naming the frame when it is already held (by index or by key)."""
+        held = self._held_as(seq_id, frame_idx, frame_key)
+        if held is not None:
+            raise ValueError(
+                f'{_describe(seq_id, frame_idx, frame_key)} was already added (as frame {held[0]} '
+                f'with frame_key {held[1]!r}): a frame counted twice would skew the scores'
+            )
+
+    def _register(self, seq_id: Hashable, frame_idx: int, frame_key: Hashable) -> None:
+        """Records a frame as held (after :meth:`_check_new`)."""
+        self._check_new(seq_id, frame_idx, frame_key)
+        self._key_of[seq_id, frame_idx] = frame_key
+        self._index_of[seq_id, frame_key] = frame_idx
+
     # ------------------------------------------------------------------ streaming
     def update(
         self,
@@ -162,13 +230,15 @@ class STQAccumulator:
         pred_sem: np.ndarray | torch.Tensor,
         pred_inst: np.ndarray | torch.Tensor,
         mask: np.ndarray | torch.Tensor,
+        *,
+        frame_key: Hashable | None = None,
     ) -> None:
         """Adds one frame.
 
         Args:
             seq_id: sequence (scene) identifier, any hashable; instance ids are matched within it.
             frame_idx: position of the frame in its sequence. Tubes are unordered sets, so it does
-                not enter the numbers; it names the frame in error messages.
+                not enter the numbers; with ``seq_id`` it identifies the frame.
             gt_sem: GT class per voxel, any shape (e.g. (X, Y, Z)), in [0, num_classes) or
                 ``ignore_label`` (not scored); checked on the whole grid.
             gt_inst: GT instance id per voxel, same shape, 0 = none, unique within the sequence.
@@ -176,12 +246,24 @@ class STQAccumulator:
             pred_inst: predicted track id per voxel, same shape, 0 = none; any non-negative
                 integers (they are remapped per frame, so large or sparse ids cost nothing).
             mask: visible region (Occ3D ``mask_camera``), same shape, bool or 0/1.
+            frame_key: keyword only: a second name of the frame within its sequence, e.g. its sample
+                token (any hashable); None (default): the frame index itself, so a frame is then
+                identified by (seq_id, frame_idx) alone. The registered metric and the offline tools
+                always pass the token.
+
+        Raises:
+            ValueError: the frame is already held -- the same (seq_id, frame_idx) or the same
+                (seq_id, frame_key) -- or its arrays are out of range (the frame is named; nothing
+                is added).
+            TypeError: a non-integer array, frame_idx or an unhashable / None key.
         """
-        if not isinstance(seq_id, Hashable):
-            raise TypeError(f'seq_id must be hashable, got {type(seq_id).__name__}')
+        seq_id = _as_key('seq_id', seq_id)
         if not isinstance(frame_idx, numbers.Integral) or isinstance(frame_idx, bool):
             raise TypeError(f'frame_idx must be an integer, got {frame_idx!r}')
-        where = f'frame {frame_idx} of sequence {seq_id!r}'
+        frame_idx = int(frame_idx)
+        frame_key = _as_key('frame_key', frame_idx if frame_key is None else frame_key)
+        self._check_new(seq_id, frame_idx, frame_key)  # before the counting: fail fast
+        where = _describe(seq_id, frame_idx, frame_key)
         arrays = {}
         for name, value in (
             ('gt_sem', gt_sem),
@@ -198,6 +280,7 @@ class STQAccumulator:
         if len(set(shapes.values())) != 1:
             raise ValueError(f'{where}: all inputs must have the same shape, got {shapes}')
         counts = self._count_frame(where, **{name: a.reshape(-1) for name, a in arrays.items()})
+        self._register(seq_id, frame_idx, frame_key)
         self._add(seq_id, counts)
 
     def _count_frame(
@@ -303,13 +386,17 @@ class STQAccumulator:
         )
         self._aq1_sum += counts.aq1_sum
         self._aq1_tubes += counts.aq1_tubes
-        self.num_frames += 1
 
     # ------------------------------------------------------------------ combining
     def merge(self, other: STQAccumulator) -> STQAccumulator:
         """Adds ``other`` (counted over frames disjoint from ours) in place; returns self.
 
         A sequence may be split between the two (tubes are sums of per-frame counts).
+
+        Raises:
+            ValueError: the settings differ, or a frame is held by both (same (seq_id, frame_idx)
+                or same (seq_id, frame_key)); the error counts them and names the first few.
+                Nothing is merged then.
         """
         if not isinstance(other, STQAccumulator):
             raise TypeError(f'can only merge an STQAccumulator, got {type(other).__name__}')
@@ -317,6 +404,19 @@ class STQAccumulator:
         differ = {k: (mine[k], theirs[k]) for k in mine if mine[k] != theirs[k]}
         if differ:
             raise ValueError(f'cannot merge accumulators with different settings (ours, theirs): {differ}')
+        shared = [(frame, self._held_as(*frame)) for frame in other.frames]
+        shared = [(frame, held) for frame, held in shared if held is not None]
+        if shared:
+            named = '; '.join(
+                f'{_describe(*frame)} (ours: frame {held[0]} with frame_key {held[1]!r})'
+                for frame, held in shared[:MAX_NAMED_FRAMES]
+            )
+            raise ValueError(
+                f'cannot merge: {len(shared)} frame(s) are held by both accumulators and would count '
+                f'twice: {named}' + (' ...' if len(shared) > MAX_NAMED_FRAMES else '')
+            )
+        for frame in other.frames:
+            self._register(*frame)
         self._confusion += other._confusion
         for seq_id, counts in other._sequences.items():
             sequence = self._sequences.get(seq_id)
@@ -325,7 +425,6 @@ class STQAccumulator:
             sequence.add(counts.gt, counts.pred, counts.overlap)
         self._aq1_sum += other._aq1_sum
         self._aq1_tubes += other._aq1_tubes
-        self.num_frames += other.num_frames
         return self
 
     def state_dict(self) -> dict:
@@ -355,19 +454,41 @@ class STQAccumulator:
             aq1_sum=self._aq1_sum,
             aq1_tubes=self._aq1_tubes,
             num_frames=self.num_frames,
+            frames=list(self.frames),  # (seq_id, frame_idx, frame_key): a merge checks them
         )
 
     @classmethod
     def from_state_dict(cls, state: dict) -> STQAccumulator:
-        """Rebuilds an accumulator from :meth:`state_dict`."""
+        """Rebuilds an accumulator from :meth:`state_dict`.
+
+        Raises:
+            KeyError: a key of the state is missing (``frames`` included: without it the frames
+                could not be checked for duplicates).
+            ValueError: the state lists a frame twice, or ``num_frames`` disagrees with ``frames``.
+        """
         missing = [
             k
-            for k in ('config', 'confusion_index', 'confusion_count', 'sequences', 'aq1_sum', 'aq1_tubes')
+            for k in (
+                'config',
+                'confusion_index',
+                'confusion_count',
+                'sequences',
+                'aq1_sum',
+                'aq1_tubes',
+                'frames',
+            )
             if k not in state
         ]
         if missing:
             raise KeyError(f'STQAccumulator state is missing {missing}')
+        frames = [tuple(frame) for frame in state['frames']]
+        if 'num_frames' in state and int(state['num_frames']) != len(frames):
+            raise ValueError(
+                f'STQAccumulator state has num_frames={state["num_frames"]} but lists {len(frames)} frames'
+            )
         acc = cls(**state['config'])
+        for seq_id, frame_idx, frame_key in frames:
+            acc._register(seq_id, int(frame_idx), frame_key)
         acc._confusion[state['confusion_index']] += state['confusion_count']
         for entry in state['sequences']:
             sequence = acc._sequences.setdefault(entry['seq_id'], _SequenceCounts())
@@ -375,7 +496,6 @@ class STQAccumulator:
             sequence.add(zip(*gt), zip(*pred), zip(zip(overlap[0], overlap[1]), overlap[2]))
         acc._aq1_sum = float(state['aq1_sum'])
         acc._aq1_tubes = int(state['aq1_tubes'])
-        acc.num_frames = int(state.get('num_frames', 0))
         return acc
 
     # ------------------------------------------------------------------ results

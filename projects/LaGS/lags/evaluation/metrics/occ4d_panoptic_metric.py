@@ -8,7 +8,7 @@ key               type / shape           meaning
 ================  =====================  ======================================================
 scene_token       hashable (str)         sequence id; track ids are matched within it
 frame_idx         int                    position of the frame in its sequence
-token             str (or sample_idx)    frame token; names saved files (needed with save_dir)
+token             str (or sample_idx)    frame token: identifies the frame, names saved files
 pred_pano_sem     (X, Y, Z) int          predicted class per voxel, in [0, num_classes)
 pred_pano_inst    (X, Y, Z) int          predicted track id per voxel, 0 = none
 gt_pano_sem       (X, Y, Z) int          GT class per voxel, ``ignore_label`` not scored
@@ -16,7 +16,9 @@ gt_pano_inst      (X, Y, Z) int          GT instance id per voxel, 0 = none
 mask_camera       (X, Y, Z) bool / 0-1   visible region (Waymo: mask_camera & infov)
 ================  =====================  ======================================================
 
-Tensors may live on any device; a missing key raises a KeyError naming it.
+Tensors may live on any device; a missing key raises a KeyError naming it. A frame is identified
+by (scene_token, frame_idx) and by (scene_token, token): the same frame scored twice -- in one
+rank or across ranks -- is a ValueError naming it, never a silently skewed score.
 """
 
 from __future__ import annotations
@@ -50,19 +52,28 @@ REQUIRED_KEYS = (
     'gt_pano_inst',
     'mask_camera',
 )
-#: Frame-token keys, in order of preference.
+#: Frame-token keys, in order of preference; every data sample must carry one of them.
 TOKEN_KEYS = ('token', 'sample_idx')
+#: Key under which :meth:`Occ4DPanopticMetric.evaluate` sends rank 0's error to every rank.
+ERROR_KEY = '_error'
+
+
+def _scalar(value: Any) -> Any:
+    """A 0-d tensor / numpy scalar as a Python value (so equal frames compare and hash equal)."""
+    return value.item() if hasattr(value, 'item') and not isinstance(value, str) else value
 
 
 @METRICS.register_module()
 class Occ4DPanopticMetric(BaseMetric):
-    """4D-POT metrics of the paper (``shared/spec/METRICS.md``), wrapping :class:`STQAccumulator`.
+    """4D-POT metrics of the paper (``docs/metrics.md``), wrapping :class:`STQAccumulator`.
 
     Distributed evaluation: every sample leaves one record of sparse counts in ``self.results``
-    (a few kB: the frame's confusion entries and tube sizes, never voxel arrays). mmengine's
-    ``collect_results`` gathers the records and drops the sampler's padding duplicates (which
-    a per-rank running sum could not undo); rank 0 merges them with
-    :meth:`STQAccumulator.merge`, additive even when a sequence is split across ranks.
+    (a few kB: the frame's confusion entries and tube sizes, never voxel arrays) with its frame
+    identity. mmengine's ``collect_results`` gathers the records of all ranks and drops the
+    sampler's padding duplicates (which a per-rank running sum could not undo); rank 0 checks
+    that no frame (scene_token, frame_idx) or (scene_token, token) occurs twice and merges them
+    with :meth:`STQAccumulator.merge` (which checks again), additive even when a sequence is
+    split across ranks.
 
     Result keys (percent, NaN where undefined): ``STQ, AQ, STQ_1, AQ_1, mIoU, mIoU_things,
     mIoU_stuff, IoU`` for region 'visible' (the corrected metric) and the same with the suffix
@@ -120,6 +131,8 @@ class Occ4DPanopticMetric(BaseMetric):
         )
         for region in self.regions:  # validates the settings now rather than at the first sample
             STQAccumulator(**self.accumulator_cfg, region=region)
+        self._deferred_error: Exception | None = None
+        self._deferring_errors = False
 
     @staticmethod
     def _as_dict(data_sample: Any) -> dict:
@@ -141,15 +154,15 @@ class Occ4DPanopticMetric(BaseMetric):
         for data_sample in data_samples:
             sample = self._as_dict(data_sample)
             missing = [key for key in REQUIRED_KEYS if key not in sample]
+            if not any(key in sample for key in TOKEN_KEYS):
+                missing.append(' or '.join(TOKEN_KEYS))
             if missing:
                 raise KeyError(f'Occ4DPanopticMetric: data sample lacks {missing} (it has {sorted(sample)})')
-            token = next((sample[k] for k in TOKEN_KEYS if k in sample), None)
-            frame_idx = sample['frame_idx']
-            if hasattr(frame_idx, 'item'):  # a 0-d tensor or numpy integer
-                frame_idx = frame_idx.item()
+            token = _scalar(next(sample[k] for k in TOKEN_KEYS if k in sample))
+            frame_idx = _scalar(sample['frame_idx'])
             if not isinstance(frame_idx, numbers.Integral):
                 raise TypeError(f'data sample {token!r}: frame_idx must be an integer, got {frame_idx!r}')
-            scene = sample['scene_token']
+            scene = _scalar(sample['scene_token'])
             states = {}
             for region in self.regions:
                 accumulator = STQAccumulator(**self.accumulator_cfg, region=region)
@@ -161,13 +174,10 @@ class Occ4DPanopticMetric(BaseMetric):
                     sample['pred_pano_sem'],
                     sample['pred_pano_inst'],
                     sample['mask_camera'],
+                    frame_key=token,
                 )
                 states[region] = accumulator.state_dict()
             if self.save_dir is not None:
-                if token is None:
-                    raise KeyError(
-                        f'Occ4DPanopticMetric(save_dir=...): data sample lacks any of {TOKEN_KEYS}'
-                    )
                 save_prediction(
                     prediction_path(self.save_dir, scene, token),
                     sample['pred_pano_sem'],
@@ -179,17 +189,24 @@ class Occ4DPanopticMetric(BaseMetric):
         """Region -> one accumulator over all records (the records of every rank).
 
         Raises:
-            ValueError: a frame (scene_token, frame_idx) that occurs twice (it would count twice).
+            ValueError: a frame that occurs twice, by (scene_token, frame_idx) or by
+                (scene_token, token): it would count twice.
         """
-        seen: dict[tuple, Any] = {}
+        by_index: dict[tuple, Any] = {}
+        by_token: dict[tuple, Any] = {}
         for record in results:
-            key = (record['scene_token'], record['frame_idx'])
-            if key in seen:
+            scene, frame_idx, token = record['scene_token'], record['frame_idx'], record['token']
+            first = by_index.get((scene, frame_idx))
+            if first is None and (scene, token) in by_token:
+                first = (by_token[scene, token], token)
+            if first is not None:
                 raise ValueError(
-                    f'frame {record["frame_idx"]} of scene {record["scene_token"]!r} was scored twice '
-                    f'(tokens {seen[key]!r} and {record["token"]!r})'
+                    f'frame {frame_idx} (token {token!r}) of scene {scene!r} was scored twice (first '
+                    f'as frame {first[0]}, token {first[1]!r}); a frame counted twice skews the '
+                    'scores (a sampler that repeats frames, or padding that collect_results kept?)'
                 )
-            seen[key] = record['token']
+            by_index[scene, frame_idx] = (frame_idx, token)
+            by_token[scene, token] = frame_idx
         merged = {}
         for region in self.regions:
             accumulator = STQAccumulator(**self.accumulator_cfg, region=region)
@@ -210,8 +227,44 @@ class Occ4DPanopticMetric(BaseMetric):
             return OCC3D_NUSCENES_CLASSES
         return tuple(f'class_{i}' for i in range(self.num_classes))
 
+    def evaluate(self, size: int) -> dict:
+        """mmengine's ``BaseMetric.evaluate``, except that an error of :meth:`compute_metrics` (a
+        frame scored twice, say) is raised on every rank.
+
+        mmengine runs ``compute_metrics`` on rank 0 alone and then broadcasts its result; an error
+        raised there would leave the other ranks waiting in that broadcast until the collective
+        times out. Here rank 0 broadcasts the error instead, re-raises the original, and every
+        other rank raises it too (a ``ValueError`` for a ``ValueError``, else a ``RuntimeError``).
+        """
+        self._deferred_error, self._deferring_errors = None, True
+        try:
+            metrics = super().evaluate(size)
+        finally:
+            self._deferring_errors = False
+        if self._deferred_error is not None:  # rank 0
+            error, self._deferred_error = self._deferred_error, None
+            raise error
+        failed = next((v for k, v in metrics.items() if k.rsplit('/', 1)[-1] == ERROR_KEY), None)
+        if failed is not None:
+            kind, message = failed
+            raise (ValueError if kind == 'ValueError' else RuntimeError)(f'on rank 0: {message}')
+        return metrics
+
     def compute_metrics(self, results: list) -> dict[str, float]:
-        """Percent metrics of every requested region; logs the per-class IoU table."""
+        """Percent metrics of every requested region; logs the per-class IoU table.
+
+        Raises:
+            ValueError: a frame occurs twice in ``results`` (see :meth:`merged_accumulators`).
+        """
+        if not self._deferring_errors:
+            return self._compute_metrics(results)
+        try:
+            return self._compute_metrics(results)
+        except Exception as error:  # any error must reach the other ranks (see evaluate)
+            self._deferred_error = error
+            return {ERROR_KEY: (type(error).__name__, str(error))}
+
+    def _compute_metrics(self, results: list) -> dict[str, float]:
         computed = {region: acc.compute() for region, acc in self.merged_accumulators(results).items()}
         table = format_iou_table(self.class_names, computed, self.accumulator_cfg['free_label'])
         print_log(f'4D-POT metrics over {len(results)} frames:\n{table}', logger='current')
