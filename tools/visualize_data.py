@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os.path as osp
-import pickle
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -41,12 +40,12 @@ def main(argv=None) -> list[str]:
     import matplotlib
 
     matplotlib.use('Agg')
+    from lags.datasets.file_io import load_pickle
     from lags.datasets.visualization import load_sample, render_sample
 
     if not osp.isfile(args.ann_file):
         raise SystemExit(f'info file {args.ann_file!r} does not exist')
-    with open(args.ann_file, 'rb') as f:
-        data = pickle.load(f)
+    data = load_pickle(args.ann_file)  # names the path when it is not a pickle or is truncated
     if not isinstance(data, dict) or 'data_list' not in data:
         raise SystemExit(f'{args.ann_file}: not a v2 info file (a dict with metainfo and data_list)')
     data_list = data['data_list']

@@ -198,9 +198,135 @@ def test_panoptic_bev_colours_things_by_track_id_and_stuff_by_class():
     inst2, sem2 = np.zeros_like(inst), np.full_like(sem, 17)
     sem2[3, 0, 0], inst2[3, 0, 0] = 4, 7
     assert tuple(bev_panoptic(sem2, inst2, palette, 17)[0, 2]) == tuple(instance_colors([7])[0])
-    grid = render_panoptic_sequence(
-        [('GT', [(sem, inst), (sem2, inst2)]), ('pred', [(sem, inst)] * 2)], palette, 17, scale=2
-    )
-    assert grid.ndim == 3 and grid.shape[2] == 3
+    # another id of the same class, at the same place: another colour
+    inst3 = np.where(inst == 7, 8, 0)
+    other = tuple(bev_panoptic(sem, inst3, palette, 17)[2, 0])
+    assert other != tuple(instance_colors([7])[0]) and other not in {tuple(c) for c in palette}
     with pytest.raises(ValueError, match='same, non-zero number of frames'):
         render_panoptic_sequence([('GT', [(sem, inst)]), ('pred', [])], palette, 17)
+
+
+def _panoptic_clip(ids=(3, 4), free=17, car=4, road=11):
+    """Two 5 x 4 x 2 frames: road under everything, two cars of ``ids`` that swap places."""
+    frames = []
+    for a, b in ((0, 3), (3, 0)):
+        sem = np.full((5, 4, 2), free, dtype=np.int64)
+        inst = np.zeros_like(sem)
+        sem[:, :, 0] = road
+        sem[1, a, 1], inst[1, a, 1] = car, ids[0]
+        sem[3, b, 1], inst[3, b, 1] = car, ids[1]
+        frames.append((sem, inst))
+    return frames
+
+
+def test_panoptic_sequence_grid_layout_and_colours():
+    from lags.datasets.visualization import bev_panoptic, render_panoptic_sequence
+
+    palette = [(10 * c, 0, 200 - 10 * c) for c in range(18)]
+    gt, pred = _panoptic_clip(), _panoptic_clip(ids=(3, 9))
+    scale, gap = 3, 2
+    img = render_panoptic_sequence([('GT', gt), ('LaGS', pred)], palette, 17, scale=scale, gap=gap)
+    ph, pw = 5 * scale, 4 * scale
+    n_rows, n_cols = 2, 2
+    assert img.dtype == np.uint8 and img.shape[0] == n_rows * (ph + gap) + gap
+    # panels are right-aligned after the title column: column c starts at W - (n_cols - c) * (pw + gap)
+    width = img.shape[1]
+    tops = [gap + r * (ph + gap) for r in range(n_rows)]
+    lefts = [width - (n_cols - c) * (pw + gap) for c in range(n_cols)]
+    for r, frames in enumerate((gt, pred)):
+        for c, (sem, inst) in enumerate(frames):
+            panel = img[tops[r] : tops[r] + ph, lefts[c] : lefts[c] + pw]
+            np.testing.assert_array_equal(panel, bev_panoptic(sem, inst, palette, 17, scale=scale))
+        # the row title is written left of the first panel, inside the row's band
+        title = img[tops[r] : tops[r] + ph, : lefts[0] - gap]
+        assert (title < 128).all(-1).any(), f'no title text in row {r}'
+    # gaps between and around the panels are white
+    panels = np.zeros(img.shape[:2], bool)
+    for t in tops:
+        for left in lefts:
+            panels[t : t + ph, left : left + pw] = True
+    right_part = np.zeros_like(panels)
+    right_part[:, lefts[0] - gap :] = True
+    assert (img[right_part & ~panels] == 255).all()
+    assert lefts[0] - gap > 0  # there is a title column at all
+
+    def colour(r, c, i, j):  # colour of voxel column (i, j) in panel (r, c) (x up, y left)
+        return tuple(img[tops[r] + (5 - 1 - i) * scale, lefts[c] + (4 - 1 - j) * scale])
+
+    # a track keeps its colour when it moves; two tracks differ; stuff under them keeps the palette
+    assert colour(0, 0, 1, 0) == colour(0, 1, 1, 3)  # id 3
+    assert colour(0, 0, 3, 3) == colour(0, 1, 3, 0)  # id 4
+    assert colour(0, 0, 1, 0) != colour(0, 0, 3, 3)
+    assert colour(0, 0, 0, 0) == colour(1, 1, 4, 2) == palette[11]
+    # the same id has the same colour in both rows, another id (9 for 4) another one
+    assert colour(1, 0, 1, 0) == colour(0, 0, 1, 0)
+    assert colour(1, 0, 3, 3) != colour(0, 0, 3, 3)
+
+
+# Distinct, saturated class colours (none is an instance colour, black text or the white background).
+VIS_PALETTE = [(230, 20, 20), (20, 230, 20), (20, 20, 230), (230, 230, 20), (20, 230, 230)]
+VIS_FREE = 4
+
+
+def _count(img_rgb, color, tol=2):
+    return int((np.abs(img_rgb.astype(int) - np.asarray(color)).max(-1) <= tol).sum())
+
+
+def _vis_sample(n_cams=1, labels=True):
+    sem = np.full((10, 10, 2), VIS_FREE, dtype=np.uint8)
+    sem[:5, :5, 0] = 0  # class 0: one quadrant on the ground
+    sem[5:, 5:, 1] = 1  # class 1 on top of the opposite quadrant
+    sem[5:, 5:, 0] = 2  # class 2 under class 1: hidden in the BEV, listed in the legend
+    inst = np.zeros(sem.shape, np.int32)
+    inst[5:, 5:, 1] = 7
+    mask = np.ones(sem.shape, np.uint8)
+    mask[:, :, 0] = 0  # the camera sees only the upper layer
+    return dict(
+        images=[np.zeros((64, 112, 3), np.uint8)] * n_cams,
+        cam_names=[f'CAM_{k}' for k in range(n_cams)],
+        lidar2img=np.stack([LIDAR2IMG] * n_cams),
+        boxes=np.zeros((0, 7)),
+        box_colors=np.zeros((0, 3), np.uint8),
+        title='scene-x | frame 0',
+        labels=dict(semantics=sem, instances=inst, mask_camera=mask) if labels else None,
+        occ_range=(-4.0, -4.0, -1.0, 4.0, 4.0, 0.6),
+        palette=VIS_PALETTE,
+        free_label=VIS_FREE,
+        class_names=['zero', 'one', 'two', 'three', 'free'],
+    )
+
+
+def _render(sample, tmp_path, **kw):
+    from lags.datasets.visualization import render_sample
+
+    path = render_sample(sample, str(tmp_path / 'sample.png'), **kw)
+    return cv2.cvtColor(_png(path), cv2.COLOR_BGR2RGB)
+
+
+def test_render_sample_shows_bev_classes_ids_and_a_legend_of_present_classes(tmp_path):
+    dpi = 72
+    img = _render(_vis_sample(), tmp_path, bev_scale=4, dpi=dpi)
+    # one camera: a 6 in wide figure, 3.6 in of camera row + 6 in of BEV row
+    assert abs(img.shape[0] - 9.6 * dpi) <= 1 and abs(img.shape[1] - 6 * dpi) <= 1
+    top0, top1, hidden, absent = (_count(img, VIS_PALETTE[c]) for c in range(4))
+    id7 = _count(img, instance_colors([7])[0])
+    # the visible classes fill a quadrant of the semantic BEV each (and a legend patch)
+    assert top0 > 100 and top1 > 100 and id7 > 100
+    # the hidden class only has its legend patch, an unused class nothing
+    assert 0 < hidden < top1 / 4 and absent == 0
+    assert _count(img, VIS_PALETTE[VIS_FREE]) == 0  # free is neither drawn nor listed
+    # restricted to mask_camera: the ground layer (class 0 and the hidden class 2) is gone
+    masked = _render(_vis_sample(), tmp_path, bev_scale=4, dpi=dpi, mask_key='mask_camera')
+    assert _count(masked, VIS_PALETTE[0]) == 0 and _count(masked, VIS_PALETTE[2]) == 0
+    assert _count(masked, VIS_PALETTE[1]) > 100 and _count(masked, instance_colors([7])[0]) > 100
+
+
+def test_render_sample_layout_of_cameras_and_the_note_without_labels(tmp_path):
+    dpi = 20
+    # four cameras: 3 a row -> 2 camera rows; 18 in x (2 x 3.6 + 6) in
+    img = _render(_vis_sample(n_cams=4), tmp_path, dpi=dpi)
+    assert abs(img.shape[1] - 18 * dpi) <= 1 and abs(img.shape[0] - (2 * 3.6 + 6) * dpi) <= 1
+    # no labels: one line of note (0.8 in) instead of the BEV row, and no class colours
+    img = _render(_vis_sample(n_cams=2, labels=False), tmp_path, dpi=dpi)
+    assert abs(img.shape[1] - 12 * dpi) <= 1 and abs(img.shape[0] - (3.6 + 0.8) * dpi) <= 1
+    assert all(_count(img, c) == 0 for c in VIS_PALETTE)

@@ -6,6 +6,7 @@ Every test runs on both engines: the chunked PyTorch path and the fused CPU kern
 from __future__ import annotations
 
 import importlib
+import inspect
 import math
 
 import pytest
@@ -17,6 +18,8 @@ from lags.ops.cpu_kernels import BACKEND_ENV, load_splat_kernel
 from lags.ops.gaussian_splat import cube_footprint, gaussian_precision, tight_footprint
 
 F64 = torch.float64
+#: The op's module (``lags.ops.gaussian_splat`` the attribute is the function), for its constants.
+gs_module = importlib.import_module('lags.ops.gaussian_splat')
 GRID_MIN = (-1.0, -0.5, 0.2)
 VOXEL = (0.3, 0.25, 0.35)
 SHAPE = (7, 6, 5)
@@ -335,3 +338,134 @@ def test_bad_grid_raises():
         gaussian_splat(*inputs, GRID_MIN, (0.3, 0.0, 0.3), SHAPE)
     with pytest.raises(ValueError, match='cutoff'):
         gaussian_splat(*inputs, GRID_MIN, VOXEL, SHAPE, cutoff=0.0)
+
+
+# ---------------------------------------------------------------- value checks (issue 17, item 4)
+@pytest.mark.parametrize('bad', [float('nan'), float('inf'), -float('inf')])
+def test_non_finite_features_raise_naming_dtype_and_index(bad):
+    inputs = random_gaussians(1, 3, 2, seed=13, dtype=torch.float32)
+    inputs[4][0, 2, 1] = bad
+    with pytest.raises(
+        ValueError, match=r'features \(torch.float32, shape \(1, 3, 2\)\) contain 1 NaN or inf'
+    ) as e:
+        gaussian_splat(*inputs, GRID_MIN, VOXEL, SHAPE)
+    assert 'index (0, 2, 1)' in str(e.value)
+
+
+@pytest.mark.parametrize(
+    'bad, shown',
+    [
+        (1.5, r'\[0.\d+, 1.5\]'),
+        (float('inf'), r'\[0.\d+, inf\]'),
+        (float('nan'), r'\[nan, nan\]'),
+        (-0.25, r'\[-0.25, '),
+    ],
+)
+def test_opacities_outside_the_unit_interval_raise_naming_dtype_and_range(bad, shown):
+    inputs = random_gaussians(1, 3, 2, seed=14)
+    inputs[3][0, 1] = bad
+    with pytest.raises(
+        ValueError, match=r'opacities must be finite and in \[0, 1\], got torch.float64 values in ' + shown
+    ):
+        gaussian_splat(*inputs, GRID_MIN, VOXEL, SHAPE)
+
+
+def test_opacity_bounds_are_accepted():
+    inputs = random_gaussians(1, 3, 2, seed=15)
+    inputs[3] = torch.tensor([[0.0, 1.0, 0.5]], dtype=F64)
+    occ, _ = gaussian_splat(*inputs, GRID_MIN, VOXEL, SHAPE)
+    assert occ.max() > 0
+
+
+@pytest.mark.parametrize('dtype', [torch.float32, torch.float64, torch.bfloat16])
+def test_scales_below_the_minimum_raise_naming_dtype_minimum_and_bound(dtype):
+    compute = torch.float64 if dtype == torch.float64 else torch.float32
+    bound = gs_module.MIN_SCALE[compute]
+    inputs = random_gaussians(1, 3, 2, seed=16, dtype=dtype)
+    inputs[1][0, 1, 2] = bound / 4
+    with pytest.raises(ValueError, match=rf'scales .* >= {bound:g} m, .* compute dtype {compute}') as e:
+        gaussian_splat(*inputs, GRID_MIN, VOXEL, SHAPE)
+    assert f'got min {float(inputs[1].min()):.4g}' in str(e.value)
+    assert (dtype == compute) != ('upcast' in str(e.value))
+
+
+def test_min_scale_is_dtype_dependent():
+    assert set(gs_module.MIN_SCALE) == {torch.float32, torch.float64}
+    assert gs_module.MIN_SCALE[torch.float64] < gs_module.MIN_SCALE[torch.float32]
+    # A float64 Gaussian far below the float32 bound is accepted.
+    run_single_gaussian(gs_module.MIN_SCALE[torch.float32] / 1e6, torch.float64)
+
+
+DYADIC_GRID_MIN, DYADIC_VOXEL = (-1.0, -0.5, 0.25), (0.25, 0.125, 0.5)
+
+
+def run_single_gaussian(scale, dtype, opacity=1.0):
+    """One isotropic Gaussian on a voxel centre (the worst case: alpha = 1, all scales equal).
+
+    Returns occ and feat at that voxel and whether every input gradient is finite.
+    """
+    # A voxel centre exact in every dtype (dyadic grid): a micrometre Gaussian is about as narrow
+    # as the float32 spacing of positions near 1 m (6e-8 m), so a centre rounded differently by an
+    # engine would move it off its own voxel by a visible fraction of a sigma.
+    centre = torch.tensor([3, 2, 2])
+    mean = torch.tensor(DYADIC_GRID_MIN, dtype=F64) + (centre + 0.5) * torch.tensor(DYADIC_VOXEL, dtype=F64)
+    inputs = [
+        mean.view(1, 1, 3), torch.full((1, 1, 3), scale, dtype=F64),
+        torch.tensor([[[0.9, 0.3, 0.2, 0.1]]], dtype=F64), torch.tensor([[opacity]], dtype=F64),
+        torch.tensor([[[1.5, -2.0]]], dtype=F64),
+    ]  # fmt: skip
+    leaves = [t.to(dtype).requires_grad_() for t in inputs]
+    occ, feat = gaussian_splat(*leaves, DYADIC_GRID_MIN, DYADIC_VOXEL, SHAPE)
+    weight = torch.randn(feat.shape, generator=torch.Generator().manual_seed(17), dtype=F64).to(dtype)
+    (3.0 * occ.sum() + (feat * weight).sum()).backward()
+    finite = all(bool(torch.isfinite(t.grad).all()) for t in leaves)
+    return occ[0, 3, 2, 2].item(), feat[0, :, 3, 2, 2].tolist(), finite
+
+
+@pytest.mark.parametrize('dtype', [torch.float32, torch.float64])
+def test_min_scale_is_the_measured_threshold(dtype, monkeypatch):
+    # At the allowed minimum: finite gradients, and at the Gaussian's own centre g = 1, so
+    # occ = 1 (eq. (1) has no opacity) and feat = occ * e (the only Gaussian there).
+    bound = gs_module.MIN_SCALE[dtype]
+    occ, feat, finite = run_single_gaussian(bound, dtype)
+    assert finite
+    assert occ == pytest.approx(1.0, abs=1e-6) and feat == pytest.approx([1.5, -2.0], rel=1e-6)
+    # The finding behind the bound: without the check, the gradients turn non-finite just below
+    # finfo.max ** (-1/6) (3.785e-7 m in float32, 4.21e-52 m in float64): alpha / (s_x s_y s_z)**2
+    # of the weight's backward overflows.
+    limit = torch.finfo(dtype).max ** (-1 / 6)
+    assert limit < bound <= 10 * limit
+    monkeypatch.setitem(gs_module.MIN_SCALE, dtype, 0.0)
+    assert run_single_gaussian(limit * 1.02, dtype)[2]
+    assert not run_single_gaussian(limit * 0.98, dtype)[2]
+    # ... and far below, even the forward fails: zero occupancy at the Gaussian's own centre.
+    assert run_single_gaussian(limit * 1e-14 if dtype == torch.float32 else 1e-160, dtype)[0] == 0.0
+
+
+def test_model_configs_stay_above_the_checks():
+    """No model config can produce scales below MIN_SCALE (the decoding head maps into scale_range)."""
+    import glob
+    import os.path as osp
+
+    from mmengine.config import Config
+
+    from lags.models.encoders.gaussian_decoding_head import GaussianDecodingHead
+
+    def scale_ranges(node):
+        if isinstance(node, dict):
+            for key, value in node.items():
+                if key == 'scale_range':
+                    yield tuple(value)
+                yield from scale_ranges(value)
+        elif isinstance(node, list | tuple):
+            for value in node:
+                yield from scale_ranges(value)
+
+    root = osp.join(osp.dirname(osp.dirname(osp.dirname(osp.abspath(__file__)))), 'configs', 'lags')
+    found = []
+    for path in sorted(glob.glob(osp.join(root, '*.py'))):
+        found += list(scale_ranges(Config.fromfile(path).to_dict()))
+    assert found, 'no scale_range in the configs'
+    default = inspect.signature(GaussianDecodingHead.__init__).parameters['scale_range'].default
+    smallest = min(r[0] for r in [*found, default])
+    assert smallest >= 0.1 > 1e4 * gs_module.MIN_SCALE[torch.float32], found

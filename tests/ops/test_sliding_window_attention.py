@@ -72,3 +72,33 @@ def test_bad_input_raises():
         sliding_window_attention(q[0], k[0], v[0], 4)
     with pytest.raises(ValueError, match='window'):
         sliding_window_attention(q, k, v, 0)
+
+
+@pytest.mark.parametrize('dtype', [torch.int64, torch.int32, torch.bool])
+def test_integer_inputs_raise_naming_the_dtype(dtype):
+    q = torch.ones(1, 2, 5, 4, dtype=dtype)
+    with pytest.raises(
+        TypeError, match=f'floating-point tensors of one dtype, got {dtype}, {dtype}, {dtype}'
+    ):
+        sliding_window_attention(q, q, q, 3)
+
+
+def test_mixed_dtypes_raise_naming_them():
+    q, k, v = qkv((1, 2, 5, 4), seed=11)
+    with pytest.raises(TypeError, match='torch.float64, torch.float32, torch.float64'):
+        sliding_window_attention(q, k.float(), v, 3)
+
+
+@pytest.mark.parametrize('length', [5, 0])
+def test_empty_feature_dim_raises_naming_the_shape(length):
+    q = torch.ones(1, 2, length, 0)
+    with pytest.raises(
+        ValueError, match=rf'feature dim D .* must be >= 1 .* got shape \(1, 2, {length}, 0\)'
+    ):
+        sliding_window_attention(q, q, q, 3)
+
+
+def test_no_heads_or_batch_give_an_empty_result():
+    for shape in ((1, 0, 5, 3), (0, 2, 5, 3)):
+        q = torch.ones(shape)
+        assert sliding_window_attention(q, q, q, 3).shape == shape

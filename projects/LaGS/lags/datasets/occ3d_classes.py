@@ -1,7 +1,7 @@
 """Class tables of the Occ3D benchmarks (names, thing classes, colours).
 
 These are dataset facts, not tunable constants: the indices are the values stored in Occ3D's
-``labels.npz`` ``semantics`` arrays, and the thing classes are the ones DATA.md / METRICS.md track.
+``labels.npz`` ``semantics`` arrays, and the thing classes are the ones docs/metrics.md tracks.
 """
 
 from __future__ import annotations

@@ -12,6 +12,7 @@ from mmdet3d.datasets import Det3DDataset
 from mmdet3d.registry import DATASETS
 from mmdet3d.structures import LiDARInstance3DBoxes
 
+from .file_io import load_info_file
 from .occ3d_classes import (
     OCC3D_NUSCENES_CLASSES,
     OCC3D_NUSCENES_PALETTE,
@@ -20,7 +21,7 @@ from .occ3d_classes import (
 )
 from .transforms.loading_images import NUSCENES_CAMERA_NAMES
 
-#: Per-sample keys the tracking pipeline needs (DATA.md); infos without them are rejected.
+#: Per-sample keys the tracking pipeline needs (docs/data.md); infos without them are rejected.
 TRACKING_KEYS: tuple[str, ...] = ('token', 'scene_token', 'frame_idx', 'ego2global', 'occ_path')
 
 #: The Occ3D grid, used where an info file's metainfo does not state its own.
@@ -33,7 +34,7 @@ OCC3D_GEOMETRY = dict(
 class Occ3DPanopticNuScenesDataset(Det3DDataset):
     """Occ3D-nuScenes 4D panoptic occupancy (also reads the synthetic world).
 
-    Info files: mmdet3d v2 (``metainfo`` + ``data_list``) with the tracking keys of DATA.md
+    Info files: mmdet3d v2 (``metainfo`` + ``data_list``) with the tracking keys of docs/data.md
     (``scene_token``, ``frame_idx``, ``occ_path``, per-instance ``instance_id``), paths relative to
     ``data_root`` (+ ``data_prefix``: ``img``, ``pts``, ``occ``). ``bbox_3d`` is
     [x, y, z, l, w, h, yaw] in the LiDAR frame with (x, y, z) the box centre (mmdet3d's v2 nuScenes
@@ -96,7 +97,30 @@ class Occ3DPanopticNuScenesDataset(Det3DDataset):
 
     # ------------------------------------------------------------------ loading
     def load_data_list(self) -> list[dict]:
-        data_list = super().load_data_list()
+        """The frames of the v2 info file (mmengine's loading, with every failure naming the file).
+
+        Raises:
+            FileNotFoundError / DataFileError: the info file is missing, or not a readable pickle
+                (e.g. truncated); TypeError / KeyError: it is not a dict with ``metainfo`` and
+                ``data_list`` (a list); each names ``ann_file``.
+        """
+        annotations = load_info_file(self.ann_file, backend_args=getattr(self, 'backend_args', None))
+        if not isinstance(annotations, dict):
+            raise TypeError(
+                f'{self.ann_file}: an info file is a dict with metainfo and data_list, got '
+                f'{type(annotations).__name__}'
+            )
+        missing = [k for k in ('metainfo', 'data_list') if k not in annotations]
+        if missing:
+            raise KeyError(f'{self.ann_file}: info file lacks {missing} (has {sorted(annotations)})')
+        if not isinstance(annotations['data_list'], list):
+            raise TypeError(
+                f'{self.ann_file}: data_list must be a list, got {type(annotations["data_list"]).__name__}'
+            )
+        # The info file's metainfo does not override METAINFO or the constructor's metainfo.
+        for key, value in annotations['metainfo'].items():
+            self._metainfo.setdefault(key, value)
+        data_list = [self.parse_data_info(raw) for raw in annotations['data_list']]
         for key, default in OCC3D_GEOMETRY.items():
             self._metainfo.setdefault(key, list(default))
         self._metainfo.setdefault('camera_names', list(self.camera_names))

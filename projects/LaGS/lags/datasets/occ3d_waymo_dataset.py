@@ -23,7 +23,7 @@ class Occ3DPanopticWaymoDataset(Occ3DPanopticNuScenesDataset):
 
     Same items as :class:`Occ3DPanopticNuScenesDataset`. With ``fold_infov`` (default), every
     frame carries ``fold_infov=True`` so that ``LaGSLoadOccPanopticGT`` evaluates on
-    ``mask_camera & infov`` (METRICS.md's Waymo region).
+    ``mask_camera & infov`` (the Waymo evaluation region of docs/metrics.md).
     """
 
     METAINFO = dict(

@@ -22,6 +22,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from .file_io import load_npz
 from .occ3d_classes import OCC3D_NUSCENES_CLASSES, OCC3D_NUSCENES_PALETTE
 
 #: The 12 edges of a box in mmdet3d's corner order (x0y0z0, x0y0z1, x0y1z1, x0y1z0, x1y0z0, ...;
@@ -302,8 +303,7 @@ def load_sample(info: dict, data_root: str, metainfo: dict, cameras: Sequence[st
         path = osp.join(data_root, info['occ_path'])
         if not osp.isfile(path):
             raise FileNotFoundError(f'{where}: occupancy labels not found: {path}')
-        with np.load(path) as f:
-            labels_npz = {k: f[k] for k in f.files}
+        labels_npz = load_npz(path, what=f'{where}: occupancy labels')
     title = ' | '.join(
         str(v)
         for v in (

@@ -1,4 +1,4 @@
-"""Public functional ops (fixed signatures, see ../shared/spec/CONTRACTS.md and docs/ops.md)."""
+"""Public functional ops (fixed signatures, see docs/ops.md)."""
 
 from .gaussian_splat import gaussian_splat
 from .serialize import serialize

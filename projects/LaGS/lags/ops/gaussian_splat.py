@@ -49,6 +49,18 @@ FOOTPRINT_PAD_VOXELS = 1e-4
 #: below this many elements: it bounds the transient memory of one chunk (~256 MiB in float32).
 CHUNK_ELEMENTS = 1 << 26
 MIN_CHANNELS_PER_PAIR = 64
+#: Smallest standard deviation (metres) accepted, per compute dtype. Why: the backward of the
+#: weight ``alpha / (s_x s_y s_z)`` forms ``alpha / (s_x s_y s_z)**2``, which overflows to inf (then
+#: 0 * inf = NaN) once ``s_x s_y s_z < sqrt(alpha / finfo.max)``. With all three scales equal and
+#: alpha = 1 (its maximum) that is ``s < finfo.max ** (-1/6)``: 3.785e-7 m in float32, 4.21e-52 m
+#: in float64, exactly where the gradients turn non-finite when measured (bisection over isotropic,
+#: rotated and overlapping Gaussians; tests/ops/test_gaussian_splat.py keeps the finding). The
+#: forward's own limit (``1 / s**2`` overflowing the precision, zero occupancy at the Gaussian's
+#: centre) lies lower, at 5.4e-20 m in float32. Each bound is that measured limit rounded up to the
+#: next power of ten; the paper's configs never go below 0.1 m (GaussianDecodingHead scale_range).
+MIN_SCALE: dict[torch.dtype, float] = {torch.float32: 1e-6, torch.float64: 1e-51}
+#: Opacities are the alpha of eq. (2): a probability-like weight (the decoding head's sigmoid).
+OPACITY_RANGE = (0.0, 1.0)
 
 
 def _sparse_csr(crow: Tensor, col: Tensor, values: Tensor, size: tuple[int, int]) -> Tensor:
@@ -538,6 +550,11 @@ def _as_vector(value, name: str, device, dtype) -> Tensor:
     return t
 
 
+def _compute_dtype(tensors: Sequence[Tensor]) -> torch.dtype:
+    """float64 if any input is float64, else float32 (bf16 / fp16 inputs are upcast)."""
+    return torch.float64 if any(t.dtype == torch.float64 for t in tensors) else torch.float32
+
+
 def _check_inputs(means, scales, rotations, opacities, features, grid_shape, cutoff):
     named = (
         ('means', means, 3), ('scales', scales, 3), ('rotations', rotations, 4),
@@ -566,18 +583,50 @@ def _check_inputs(means, scales, rotations, opacities, features, grid_shape, cut
         raise ValueError(f'gaussian_splat: grid_shape must be 3 positive ints (X, Y, Z), got {grid_shape!r}')
     if not (isinstance(cutoff, int | float) and math.isfinite(cutoff) and cutoff > 0):
         raise ValueError(f'gaussian_splat: cutoff must be a positive finite number, got {cutoff!r}')
+    if means.shape[1] == 0:
+        return  # no Gaussians: no values to check
+    dtype = _compute_dtype([t for _, t, _ in named])
     with torch.no_grad():
-        if not torch.isfinite(means).all():
-            raise ValueError('gaussian_splat: means contain NaN or inf')
-        if not (torch.isfinite(scales).all() and (scales > 0).all()):
-            raise ValueError('gaussian_splat: scales must be finite and > 0 (standard deviations in metres)')
+        # One reduction per input, read back in a single transfer. aminmax propagates NaN and shows
+        # inf, so "min and max finite" means "all finite" (and is ~10x cheaper than isfinite().all()).
         norms = rotations.norm(dim=-1)
-        if not (torch.isfinite(norms).all() and (norms > 0).all()):
-            raise ValueError(
-                'gaussian_splat: rotations must be finite quaternions (w, x, y, z) of non-zero norm'
-            )
-        if not (torch.isfinite(opacities).all() and (opacities >= 0).all()):
-            raise ValueError('gaussian_splat: opacities must be finite and >= 0')
+        stats = (
+            *means.aminmax(), *scales.aminmax(), *norms.aminmax(), *opacities.aminmax(),
+            *(features.aminmax() if features.numel() else (features.new_zeros(()),) * 2),
+        )  # fmt: skip
+        (m_min, m_max, s_min, s_max, n_min, n_max, o_min, o_max, f_min, f_max) = torch.stack(
+            [v.to(dtype) for v in stats]
+        ).tolist()
+    if not (math.isfinite(m_min) and math.isfinite(m_max)):
+        raise ValueError(
+            f'gaussian_splat: means contain NaN or inf ({means.dtype}, shape {tuple(means.shape)})'
+        )
+    min_scale = MIN_SCALE[dtype]
+    # compared in the compute dtype: a float32 tensor holding 1e-6 is 9.99999997e-7 in Python
+    if not (math.isfinite(s_max) and s_min >= torch.tensor(min_scale, dtype=dtype).item()):  # NaN fails
+        upcast = '' if scales.dtype == dtype else f' (scales are {scales.dtype}, upcast)'
+        raise ValueError(
+            f'gaussian_splat: scales must be finite standard deviations >= {min_scale:g} m, the smallest '
+            f'that keeps the gradients finite in the compute dtype {dtype}{upcast}; got min {s_min:.4g}, '
+            f'max {s_max:.4g}'
+        )
+    if not (math.isfinite(n_max) and n_min > 0):
+        raise ValueError(
+            'gaussian_splat: rotations must be finite quaternions (w, x, y, z) of non-zero norm, got '
+            f'{rotations.dtype} norms in [{n_min:.4g}, {n_max:.4g}]'
+        )
+    lo, hi = OPACITY_RANGE
+    if not (lo <= o_min and o_max <= hi):  # NaN fails, inf is out of range
+        raise ValueError(
+            f'gaussian_splat: opacities must be finite and in [{lo:g}, {hi:g}], got {opacities.dtype} '
+            f'values in [{o_min:.4g}, {o_max:.4g}]'
+        )
+    if not (math.isfinite(f_min) and math.isfinite(f_max)):
+        bad = torch.nonzero(~torch.isfinite(features))
+        raise ValueError(
+            f'gaussian_splat: features ({features.dtype}, shape {tuple(features.shape)}) contain '
+            f'{bad.shape[0]} NaN or inf values, first at index {tuple(bad[0].tolist())}'
+        )
 
 
 def gaussian_splat(
@@ -597,10 +646,12 @@ def gaussian_splat(
 
     Args:
         means: (B, G, 3) centres mu in metres.
-        scales: (B, G, 3) standard deviations along the Gaussian's own axes, metres, > 0.
+        scales: (B, G, 3) standard deviations along the Gaussian's own axes, metres, finite and
+            >= ``MIN_SCALE[compute dtype]`` (1e-6 m in float32, 1e-51 m in float64; smaller ones
+            overflow the gradients, see :data:`MIN_SCALE`).
         rotations: (B, G, 4) quaternions (w, x, y, z), normalised here (any non-zero norm).
-        opacities: (B, G) alpha >= 0; weighs the feature average only (eq. (2)).
-        features: (B, G, C) embeddings e.
+        opacities: (B, G) alpha in [0, 1]; weighs the feature average only (eq. (2)).
+        features: (B, G, C) embeddings e, finite.
         grid_min: (3,) metres, the grid's lower corner; voxel centres are
             ``grid_min + (index + 0.5) * voxel_size``.
         voxel_size: (3,) metres.
@@ -616,11 +667,16 @@ def gaussian_splat(
         in ``torch.channels_last_3d`` memory format (a view of the voxel-major accumulator; conv3d
         takes it as is, ``.contiguous()`` gives the default layout). Both are differentiable with
         respect to all five input tensors.
+
+    Raises:
+        TypeError / ValueError: naming the input, its dtype and shape or offending range: a
+            non-float or misshaped tensor, NaN / inf in any input, scales below ``MIN_SCALE``,
+            opacities outside [0, 1], zero-norm rotations, a bad grid or cutoff.
     """
     _check_inputs(means, scales, rotations, opacities, features, grid_shape, cutoff)
     grid_shape = tuple(int(n) for n in grid_shape)
     inputs = (means, scales, rotations, opacities, features)
-    dtype = torch.float64 if any(t.dtype == torch.float64 for t in inputs) else torch.float32
+    dtype = _compute_dtype(inputs)
     device = means.device
     grid_min_t = _as_vector(grid_min, 'grid_min', device, dtype)
     voxel_size_t = _as_vector(voxel_size, 'voxel_size', device, dtype)

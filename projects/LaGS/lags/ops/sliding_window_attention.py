@@ -58,6 +58,11 @@ def sliding_window_attention(
 
     Returns:
         (B, H, L, D): ``softmax(q k^T * D**-0.5 + band mask) v`` for every query.
+
+    Raises:
+        ValueError: a tensor that is not (B, H, L, D), shapes that differ, D == 0, or a bad
+            ``window`` / ``block_size`` (the message names the shapes or value).
+        TypeError: q, k, v not floating point or of different dtypes (the message names them).
     """
     for name, t in (('q', q), ('k', k), ('v', v)):
         if not isinstance(t, Tensor) or t.dim() != 4:
@@ -68,6 +73,17 @@ def sliding_window_attention(
             'sliding_window_attention: q, k and v must have the same (B, H, L, D) shape, got '
             f'{tuple(q.shape)}, {tuple(k.shape)}, {tuple(v.shape)}'
         )
+    dtypes = (q.dtype, k.dtype, v.dtype)
+    if not all(d.is_floating_point for d in dtypes) or len(set(dtypes)) != 1:
+        raise TypeError(
+            'sliding_window_attention: q, k and v must be floating-point tensors of one dtype, got '
+            f'{q.dtype}, {k.dtype}, {v.dtype}'
+        )
+    if q.shape[-1] == 0:
+        raise ValueError(
+            'sliding_window_attention: the feature dim D of q, k, v (B, H, L, D) must be >= 1 (the '
+            f'scores are scaled by D**-0.5), got shape {tuple(q.shape)}'
+        )
     if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         raise ValueError(f'sliding_window_attention: window must be a positive int, got {window!r}')
     if block_size is not None and (
@@ -75,7 +91,7 @@ def sliding_window_attention(
     ):
         raise ValueError(f'sliding_window_attention: block_size must be a positive int, got {block_size!r}')
     bsz, heads, length, dim = q.shape
-    if length == 0:
+    if length == 0 or heads == 0:  # nothing to attend (the blocked views below need L, H >= 1)
         return q.new_zeros(q.shape)
     half = window // 2
     block = min(block_size or window, length)

@@ -1,6 +1,6 @@
 """Box-to-voxel instance assignment: the rule that turns Occ3D semantics into 4D panoptic labels.
 
-DATA.md's rule, for every voxel of an Occ3D *thing* class c:
+The rule (docs/data.md), for every voxel of an Occ3D *thing* class c:
 
 1. the id of the GT box of class c that contains the voxel centre;
 2. several boxes of class c contain it: the box whose centre is nearest relative to its size

@@ -16,7 +16,6 @@ All paths in the infos are relative to ``out_dir`` (the info files' folder).
 
 from __future__ import annotations
 
-import json
 import os
 import os.path as osp
 import pickle
@@ -24,6 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..file_io import load_json, load_npz
 from ..occ3d_classes import (
     NUSCENES_CATEGORY_TO_OCC3D,
     OCC3D_NUSCENES_CLASSES,
@@ -57,8 +57,7 @@ def load_scene_splits(
     """Scene names per split: from ``split_file`` (JSON {split: [names]}), the devkit's official
     lists for known versions, or all scenes as ``train``."""
     if split_file is not None:
-        with open(split_file) as f:
-            splits = json.load(f)
+        splits = load_json(split_file, what='split file')
         if not isinstance(splits, dict):
             raise ValueError(f'{split_file}: expected a JSON object {{split: [scene names]}}')
         return {k: list(v) for k, v in splits.items()}
@@ -193,8 +192,7 @@ def create_nuscenes_panoptic_infos(
                 src = osp.join(occ3d_root, name, token, 'labels.npz')
                 if not osp.exists(src):
                     raise FileNotFoundError(f'Occ3D labels missing for sample {token} of {name}: {src}')
-                with np.load(src) as npz:
-                    occ = {k: npz[k] for k in npz.files}
+                occ = load_npz(src, what='Occ3D labels')  # names the path / key if damaged
                 for k in ('semantics', 'mask_camera', 'mask_lidar'):
                     if k not in occ:
                         raise KeyError(f'{src}: missing key {k!r} (has {sorted(occ)})')

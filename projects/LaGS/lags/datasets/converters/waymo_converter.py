@@ -1,4 +1,4 @@
-"""TrackOcc's Occ3D-Waymo release -> mmdet3d v2 infos with the tracking keys of DATA.md.
+"""TrackOcc's Occ3D-Waymo release -> mmdet3d v2 infos with the tracking keys of docs/data.md.
 
 Input (``<root>`` is mmdet3d's ``kitti_format`` folder)::
 
@@ -51,6 +51,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..file_io import load_npz, load_pickle
 from ..occ3d_classes import (
     OCC3D_WAYMO_CLASSES,
     OCC3D_WAYMO_PALETTE,
@@ -306,8 +307,7 @@ def load_waymo_frames(info_path: str) -> list[dict]:
     ``sample_idx``."""
     if not osp.isfile(info_path):
         raise FileNotFoundError(f'Waymo info file not found: {info_path}')
-    with open(info_path, 'rb') as f:
-        data = pickle.load(f)
+    data = load_pickle(info_path, what='Waymo info file')  # names the path if not a pickle / truncated
     if isinstance(data, dict) and 'data_list' in data:
         cats = (data.get('metainfo') or {}).get('categories')
         names = (
@@ -336,8 +336,7 @@ def load_pano_voxels(path: str, grid_shape: Sequence[int]) -> dict[str, np.ndarr
     """Read and check a ``pano_voxel04`` file: every key of ``PANO_KEYS`` with shape ``grid_shape``."""
     if not osp.isfile(path):
         raise FileNotFoundError(f'TrackOcc panoptic labels missing: {path}')
-    with np.load(path) as npz:
-        data = {k: npz[k] for k in npz.files}
+    data = load_npz(path, what='TrackOcc panoptic labels')  # names the path / key if damaged
     missing = [k for k in PANO_KEYS if k not in data]
     if missing:
         raise KeyError(f'{path}: missing keys {missing} (has {sorted(data)})')

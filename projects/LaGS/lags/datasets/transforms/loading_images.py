@@ -8,7 +8,8 @@ import mmcv
 import numpy as np
 from mmcv.transforms import BaseTransform
 from mmdet3d.registry import TRANSFORMS
-from mmengine.fileio import get
+
+from ..file_io import read_bytes
 
 NUSCENES_CAMERA_NAMES: tuple[str, ...] = (
     'CAM_FRONT',
@@ -96,9 +97,13 @@ class LaGSLoadMultiViewImages(BaseTransform):
         for cam in self.camera_names:
             info = images[cam]
             path = info['img_path']
-            img = mmcv.imfrombytes(get(path, backend_args=self.backend_args), flag=self.color_type)
+            raw = read_bytes(path, self.backend_args, f'{where}: {cam} image')
+            try:
+                img = mmcv.imfrombytes(raw, flag=self.color_type)
+            except Exception as e:  # decoders raise their own types (cv2.error, PIL errors)
+                raise OSError(f'{where}: could not decode image {path} ({type(e).__name__}: {e})') from e
             if img is None:
-                raise OSError(f'{where}: could not decode image {path}')
+                raise OSError(f'{where}: could not decode image {path} ({len(raw)} bytes)')
             if imgs and img.shape != imgs[0].shape and not self.pad_to_common_size:
                 raise ValueError(
                     f'{where}: image {path} has shape {img.shape}, camera 0 has {imgs[0].shape} '

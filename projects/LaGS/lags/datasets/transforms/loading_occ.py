@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 from mmcv.transforms import BaseTransform
 from mmdet3d.registry import TRANSFORMS
-from mmengine.fileio import get
+
+from ..file_io import load_npz
 
 
 def _mask(arr: np.ndarray, key: str, path: str) -> np.ndarray:
@@ -28,7 +27,7 @@ class LaGSLoadOccPanopticGT(BaseTransform):
     Reads ``results['occ_path']``: an ``.npz`` with ``semantics``, ``instances`` (0 = none),
     ``mask_camera``, ``mask_lidar`` and, for Waymo, ``infov``, each (X, Y, Z) ([X, Y, Z] as Occ3D
     stores them). When ``results['fold_infov']`` is True (the Waymo dataset sets it), the camera
-    mask becomes ``mask_camera & infov``, the evaluation region of METRICS.md.
+    mask becomes ``mask_camera & infov``, the evaluation region of docs/metrics.md.
 
     Added keys:
 
@@ -42,6 +41,10 @@ class LaGSLoadOccPanopticGT(BaseTransform):
         ignore_label: the one label outside [0, num_classes) that is accepted.
         with_instances: require ``instances`` (False: Occ3D semantic-only files, ids all 0).
         backend_args: mmengine file backend arguments.
+
+    Every error names the file: ``FileNotFoundError`` (missing), ``DataFileError`` (a ValueError:
+    not an .npz, truncated, or a damaged key, named), ``KeyError`` (missing keys, named),
+    ``ValueError`` / ``TypeError`` (a key of the wrong shape, dtype or values, named).
     """
 
     def __init__(
@@ -62,12 +65,8 @@ class LaGSLoadOccPanopticGT(BaseTransform):
         if 'occ_path' not in results:
             raise KeyError(f"sample {results.get('token', '?')}: no 'occ_path' in the info")
         path = results['occ_path']
-        try:
-            raw = get(path, backend_args=self.backend_args)
-        except FileNotFoundError as e:
-            raise FileNotFoundError(f'occupancy labels not found: {path}') from e
-        with np.load(io.BytesIO(raw)) as npz:
-            data = {k: npz[k] for k in npz.files}
+        # names the file (and key) when it is missing, not an .npz (e.g. truncated) or damaged
+        data = load_npz(path, backend_args=self.backend_args, what='occupancy labels')
         need = ['semantics', 'mask_camera', 'mask_lidar'] + (['instances'] if self.with_instances else [])
         fold = bool(results.get('fold_infov', False))
         if fold:
