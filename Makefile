@@ -9,8 +9,8 @@ PYTEST_ARGS ?=
 
 help:
 	@echo "make env     build / update the pinned environment in $(VENV) (idempotent)"
-	@echo "make test    make env + ruff + the whole pytest suite"
-	@echo "make lint    ruff check + ruff format --check"
+	@echo "make test    make env + make lint + the whole pytest suite"
+	@echo "make lint    ruff check + ruff format --check + codespell (what .pre-commit-config.yaml runs)"
 	@echo "make format  ruff format + ruff check --fix"
 	@echo "make data    write the small synthetic world to $(DATA_DIR) (seeded, ~15 s)"
 	@echo "make demo    env + data + stage-1 and stage-2 training + tests of LaGS and Per-Frame, on CPU"
@@ -18,9 +18,11 @@ help:
 env:
 	@VENV=$(VENV) bash tools/setup_env.sh
 
+# The hooks of .pre-commit-config.yaml, over the whole tree (codespell: see .codespellrc).
 lint: env
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/codespell
 
 format: env
 	$(VENV)/bin/ruff format .

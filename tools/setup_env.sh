@@ -3,7 +3,7 @@
 #
 #   .venv/                 the stack of requirements/lock.txt, every version pinned, installed
 #                          with --no-deps (several upstream metadata pins are wrong for this
-#                          stack, see ../shared/spec/ENVIRONMENT.md), plus this project editable.
+#                          stack, see docs/environment.md), plus this project editable.
 #   $LAGS_CACHE_DIR/wheels/cp<py>-torch<ver>/mmcv-2.1.0-*.whl
 #                          mmcv built once from its sdist with ops, reused by every later run and
 #                          every fresh clone on this machine (default cache: ~/.cache/lags).
