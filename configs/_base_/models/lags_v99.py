@@ -10,6 +10,15 @@ free_label = 17
 thing_classes = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10)
 stuff_classes = (0, 11, 12, 13, 14, 15, 16)
 
+# Loss and matching-cost building blocks of the decoder criterion (the weights are set below).
+_focal_loss = dict(type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0, alpha=0.25)
+_mask_bce_loss = dict(type='mmdet.CrossEntropyLoss', use_sigmoid=True)
+_dice_loss = dict(type='mmdet.DiceLoss', use_sigmoid=True, activate=True, naive_dice=True, eps=1.0)
+_mask_match_costs = [  # mask BCE 1 + dice 1, for both query kinds
+    dict(type='mmdet.CrossEntropyLossCost', use_sigmoid=True, weight=1.0),
+    dict(type='mmdet.DiceCost', pred_act=True, eps=1.0, naive_dice=True, weight=1.0),
+]
+
 model = dict(
     type='LaGS',
     # 'lidar': grid, labels and GT boxes in the LiDAR frame; the Occ3D-nuScenes configs use 'ego'
@@ -95,52 +104,23 @@ model = dict(
             type='LaGSPanopticCriterion',
             num_match_points=12544,  # Mask2Former's point count for the matching costs
             box_code_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2],  # PETR: velocity 0.2
-            inst_cls_loss=dict(
-                type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0, alpha=0.25, loss_weight=2.0
-            ),
+            inst_cls_loss=dict(_focal_loss, loss_weight=2.0),
             inst_box_loss=dict(type='mmdet.L1Loss', loss_weight=0.25),
             # mmdet's sigmoid CrossEntropyLoss passes class_weight to BCE as its positive weight.
-            inst_mask_loss=dict(
-                type='mmdet.CrossEntropyLoss', use_sigmoid=True, class_weight=[8.0], loss_weight=100.0
-            ),
-            inst_dice_loss=dict(
-                type='mmdet.DiceLoss',
-                use_sigmoid=True,
-                activate=True,
-                naive_dice=True,
-                eps=1.0,
-                loss_weight=5.0,
-            ),
-            sem_cls_loss=dict(
-                type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0, alpha=0.25, loss_weight=2.0
-            ),
-            sem_mask_loss=dict(
-                type='mmdet.CrossEntropyLoss', use_sigmoid=True, class_weight=None, loss_weight=5.0
-            ),
-            sem_dice_loss=dict(
-                type='mmdet.DiceLoss',
-                use_sigmoid=True,
-                activate=True,
-                naive_dice=True,
-                eps=1.0,
-                loss_weight=5.0,
-            ),
+            inst_mask_loss=dict(_mask_bce_loss, class_weight=[8.0], loss_weight=100.0),
+            inst_dice_loss=dict(_dice_loss, loss_weight=5.0),
+            sem_cls_loss=dict(_focal_loss, loss_weight=2.0),
+            sem_mask_loss=dict(_mask_bce_loss, class_weight=None, loss_weight=5.0),
+            sem_dice_loss=dict(_dice_loss, loss_weight=5.0),
             inst_assigner=dict(
                 type='LaGSHungarianAssigner3D',
                 match_costs=[
                     dict(type='mmdet.FocalLossCost', alpha=0.25, gamma=2.0, weight=2.0),
                     dict(type='LaGSBBox3DL1Cost', weight=0.25),
-                    dict(type='mmdet.CrossEntropyLossCost', use_sigmoid=True, weight=1.0),
-                    dict(type='mmdet.DiceCost', pred_act=True, eps=1.0, naive_dice=True, weight=1.0),
+                    *_mask_match_costs,
                 ],
             ),
-            sem_assigner=dict(
-                type='LaGSHungarianAssigner3D',
-                match_costs=[
-                    dict(type='mmdet.CrossEntropyLossCost', use_sigmoid=True, weight=1.0),
-                    dict(type='mmdet.DiceCost', pred_act=True, eps=1.0, naive_dice=True, weight=1.0),
-                ],
-            ),
+            sem_assigner=dict(type='LaGSHungarianAssigner3D', match_costs=_mask_match_costs),
         ),
     ),
     # Stage 18: the inference merge; its classes come from the decoder.
