@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # `make demo`: LaGS end to end on the synthetic world, on CPU.
 #   1. the synthetic world (make data)        4. test LaGS and the Per-Frame baseline (same weights)
-#   2. stage 1: single frames, 36 epochs      5. the STQ / AQ / mIoU table side by side
-#   3. stage 2: 3-frame clips + tracking       6. PNG renderings of predicted panoptic voxels over time
+#   2. stage 1: single frames, 36 epochs      5. the baselines of Table I on the stage-1 model
+#   3. stage 2: 3-frame clips + tracking       6. the STQ / AQ / mIoU tables side by side
+#                                              7. PNG renderings of predicted panoptic voxels over time
 # Outputs: work_dirs/demo/. Environment: PYTHON (default .venv/bin/python), DEMO_DIR.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -17,16 +18,16 @@ mkdir -p "$OUT/logs"
 start=$(date +%s)
 step() { printf '\n[make demo] %s (%ds)\n' "$*" "$(( $(date +%s) - start ))"; }
 
-step "1/6 synthetic world -> $DATA"
+step "1/7 synthetic world -> $DATA"
 if [ ! -f "$DATA/synthetic_infos_val.pkl" ]; then
   make --no-print-directory data DATA_DIR="$DATA"
 fi
-step "2/6 stage 1 (single frames, 36 epochs)"
+step "2/7 stage 1 (single frames, 36 epochs)"
 "$PY" tools/train.py "$S1" --work-dir "$OUT/stage1" --device cpu --cfg-options "train_dataloader.dataset.data_root=$DATA/" "val_dataloader.dataset.data_root=$DATA/" > "$OUT/logs/stage1.log" 2>&1 || { tail -n 40 "$OUT/logs/stage1.log"; exit 1; }
 grep -E 'Epoch\(val\)' "$OUT/logs/stage1.log" | tail -n 1
-step "3/6 stage 2 (3-frame clips, tracking), from the stage-1 checkpoint"
+step "3/7 stage 2 (3-frame clips, tracking), from the stage-1 checkpoint"
 "$PY" tools/train.py "$S2" --work-dir "$OUT/stage2" --device cpu --cfg-options "load_from=$OUT/stage1/epoch_36.pth" "train_dataloader.dataset.data_root=$DATA/" "val_dataloader.dataset.data_root=$DATA/" "train_cfg.val_interval=100" > "$OUT/logs/stage2.log" 2>&1 || { tail -n 40 "$OUT/logs/stage2.log"; exit 1; }
-step "4/6 test: LaGS and the Per-Frame baseline"
+step "4/7 test: LaGS and the Per-Frame baseline"
 for name in lags perframe; do
   cfg=$S2; [ "$name" = perframe ] && cfg=$PF
   "$PY" tools/test.py "$cfg" "$OUT/stage2/epoch_2.pth" --work-dir "$OUT/test_$name" --device cpu \
@@ -34,9 +35,25 @@ for name in lags perframe; do
     --cfg-options "test_dataloader.dataset.data_root=$DATA/" "test_evaluator.save_dir=$OUT/pred_$name" \
     > "$OUT/logs/test_$name.log" 2>&1 || { tail -n 40 "$OUT/logs/test_$name.log"; exit 1; }
 done
-step "5/6 results on the synthetic validation scenes"
+step "5/7 Table I analogue: association baselines on the shared single-frame (stage-1) model"
+BASELINES="perframe minvis ctvis lca ab3dmot"
+for name in $BASELINES; do
+  "$PY" tools/test.py "configs/baselines/${name}_lags-smoke_r18_synthetic.py" "$OUT/stage1/epoch_36.pth" \
+    --work-dir "$OUT/test_s1_$name" --device cpu --out-metrics "$OUT/metrics_s1_$name.json" \
+    --cfg-options "test_dataloader.dataset.data_root=$DATA/" \
+    > "$OUT/logs/test_s1_$name.log" 2>&1 || { tail -n 40 "$OUT/logs/test_s1_$name.log"; exit 1; }
+done
+step "6/7 results on the synthetic validation scenes"
+echo "LaGS and Per-Frame, the same stage-2 weights:"
 "$PY" tools/analysis/compare_metrics.py "LaGS=$OUT/metrics_lags.json" "Per-Frame=$OUT/metrics_perframe.json" | tee "$OUT/results.txt"
-step "6/6 renderings"
+echo
+echo "Table I analogue (baselines on the stage-1 model, LaGS after stage 2):"
+"$PY" tools/analysis/compare_metrics.py \
+  "Per-Frame=$OUT/metrics_s1_perframe.json" "MinVIS=$OUT/metrics_s1_minvis.json" "CTVIS=$OUT/metrics_s1_ctvis.json" \
+  "4D-LCA=$OUT/metrics_s1_lca.json" "AB3DMOT=$OUT/metrics_s1_ab3dmot.json" "LaGS=$OUT/metrics_lags.json" \
+  --keys STQ AQ STQ_1 AQ_1 mIoU IoU \
+  | tee "$OUT/table1.txt"
+step "7/7 renderings"
 "$PY" tools/render_predictions.py --ann-file "$DATA/synthetic_infos_val.pkl" --data-root "$DATA" --out "$OUT/renders" \
   --pred "LaGS=$OUT/pred_lags" --pred "Per-Frame=$OUT/pred_perframe"
 step "done in $(( $(date +%s) - start )) s; outputs in $OUT/"

@@ -283,7 +283,11 @@ def test_official_layout_files_score_like_ours_and_a_wrong_layout_is_named(tool,
     official, unmarked = tmp_path / 'official', tmp_path / 'unmarked'
     for seq, t, _, _, ps, pi, _ in frames:
         token = f'{seq}-{t:02d}'
-        _write_plain(prediction_path(official, seq, token), ps.astype(np.uint8).transpose(2, 1, 0), pi.T)
+        # the release's files: [Z, Y, X], -1 = no instance
+        release_inst = np.where(pi == 0, -1, pi).astype(np.int64).T
+        _write_plain(
+            prediction_path(official, seq, token), ps.astype(np.uint8).transpose(2, 1, 0), release_inst
+        )
         _write_plain(prediction_path(unmarked, seq, token), ps.astype(np.uint8), pi)
     ours = tool.evaluate(pred_dir, ann_file, layout='ours')['visible']
     assert_results_equal(tool.evaluate(official, ann_file, layout='official')['visible'], ours)

@@ -1,7 +1,8 @@
 """`make demo`'s pipeline end to end (tools/demo.sh): LaGS must track better than Per-Frame.
 
-About 10 minutes on two cores: the synthetic world, stage 1 (36 epochs), stage 2 (3-frame
-clips), tests of LaGS and of the Per-Frame baseline with the same weights, the table, renderings.
+About 15 minutes on two cores: the synthetic world, stage 1 (36 epochs), stage 2 (3-frame
+clips), tests of LaGS and of the Per-Frame baseline with the same weights, the association
+baselines of Table I on the stage-1 model, the tables, renderings.
 """
 
 from __future__ import annotations
@@ -32,5 +33,19 @@ def test_demo_lags_tracks_better_than_per_frame(tmp_path):
     # Stage 1 learned the scene (majority-class prediction scores mIoU < 1 on these scenes).
     assert lags['occ4d/mIoU'] > 15.0
     assert 'LaGS' in proc.stdout and 'Per-Frame' in proc.stdout
+    # Table I analogue: the association baselines on the one stage-1 model.
+    s1 = {}
+    for name in ('perframe', 'minvis', 'ctvis', 'lca', 'ab3dmot'):
+        with open(tmp_path / 'demo' / f'metrics_s1_{name}.json') as f:
+            s1[name] = json.load(f)
+    # Association only renames instances: the semantics, hence mIoU and IoU, are the same for all.
+    for name, result in s1.items():
+        for key in ('occ4d/mIoU', 'occ4d/IoU'):
+            assert result[key] == pytest.approx(s1['perframe'][key]), (name, key, result, s1['perframe'])
+    # Linking instances over time never loses to fresh ids every frame on the same masks.
+    for name in ('lca', 'ab3dmot'):
+        assert s1[name]['occ4d/AQ'] >= s1['perframe']['occ4d/AQ'], (name, s1)
+    for row in ('MinVIS', 'CTVIS', '4D-LCA', 'AB3DMOT'):
+        assert row in proc.stdout
     renders = sorted(os.listdir(tmp_path / 'demo' / 'renders'))
     assert renders and all(r.endswith('.png') for r in renders)

@@ -62,6 +62,10 @@ def stored_shape(grid_shape: tuple[int, ...], layout: str) -> tuple[int, ...]:
     return tuple(grid_shape[GRID_AXES.index(axis)] for axis in axes)
 
 
+#: "No instance" in the authors' release files (ours is 0, the id of no instance everywhere).
+OFFICIAL_NO_INSTANCE = -1
+
+
 def _layout_axes(layout: str) -> str:
     if layout not in LAYOUT_AXES:
         raise ValueError(f'layout must be one of {LAYOUTS}, got {layout!r}')
@@ -78,16 +82,23 @@ def _as_integer_array(name: str, value: np.ndarray | torch.Tensor) -> np.ndarray
 
 
 def save_prediction(
-    path: str | Path, pano_sem: np.ndarray | torch.Tensor, pano_inst: np.ndarray | torch.Tensor
+    path: str | Path,
+    pano_sem: np.ndarray | torch.Tensor,
+    pano_inst: np.ndarray | torch.Tensor,
+    *,
+    layout: str = 'ours',
 ) -> None:
-    """Writes one frame's prediction in layout ``'ours'`` with its marker (compressed .npz; the
-    arrays keep their dtypes).
+    """Writes one frame's prediction (compressed .npz; the arrays keep their dtypes).
 
     Args:
         path: the .npz file (parent folders are created).
         pano_sem: (X, Y, Z) class per voxel.
-        pano_inst: (X, Y, Z) track id per voxel, 0 = none.
+        pano_inst: (X, Y, Z) track id per voxel (0 = none; the official release uses -1).
+        layout: ``'ours'`` stores [X, Y, Z] with the ``layout`` marker; ``'official'`` stores
+            [Z, Y, X] without a marker and no instance as -1, as the authors' release
+            (:func:`load_prediction` reads both).
     """
+    axes = _layout_axes(layout)
     sem = _as_integer_array(PRED_SEM_KEY, pano_sem)
     inst = _as_integer_array(PRED_INST_KEY, pano_inst)
     if sem.shape != inst.shape:
@@ -96,8 +107,14 @@ def save_prediction(
         raise ValueError(f'{PRED_SEM_KEY} must be an {_axes_text(GRID_AXES)} grid, got shape {sem.shape}')
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    marker = np.array(LAYOUT_AXES['ours'])
-    np.savez_compressed(path, **{PRED_SEM_KEY: sem, PRED_INST_KEY: inst, LAYOUT_KEY: marker})
+    if layout == 'ours':
+        marker = np.array(LAYOUT_AXES['ours'])
+        np.savez_compressed(path, **{PRED_SEM_KEY: sem, PRED_INST_KEY: inst, LAYOUT_KEY: marker})
+        return
+    to_stored = [GRID_AXES.index(axis) for axis in axes]  # grid axis of each stored axis
+    sem, inst = (np.ascontiguousarray(a.transpose(to_stored)) for a in (sem, inst))
+    inst = np.where(inst == 0, OFFICIAL_NO_INSTANCE, inst).astype(np.promote_types(inst.dtype, np.int8))
+    np.savez_compressed(path, **{PRED_SEM_KEY: sem, PRED_INST_KEY: inst})
 
 
 def load_prediction(
@@ -114,7 +131,8 @@ def load_prediction(
             must name the same order.
 
     Returns:
-        (pano_sem, pano_inst), integer arrays in [X, Y, Z] order whatever the stored layout.
+        (pano_sem, pano_inst), integer arrays in [X, Y, Z] order whatever the stored layout;
+        ``pano_inst`` 0 = no instance (an official file's -1 becomes 0).
 
     Raises:
         ValueError: an unknown ``layout``.
@@ -163,6 +181,15 @@ def load_prediction(
                 f'{wanted if len(wanted) == len(axes) else "a 3-D grid"} for layout {layout!r} '
                 f'({_axes_text(axes)}' + ('' if shape is None else f' of the grid {tuple(shape)}') + ')'
             )
+    if layout == 'official':
+        inst = arrays[1]
+        bad = inst < OFFICIAL_NO_INSTANCE
+        if bad.any():
+            raise PredictionFileError(
+                f'prediction file {path}: {PRED_INST_KEY} holds ids {np.unique(inst[bad])[:5].tolist()} '
+                f'below {OFFICIAL_NO_INSTANCE} (the release marks no instance with -1)'
+            )
+        arrays[1] = np.where(inst == OFFICIAL_NO_INSTANCE, 0, inst)
     to_grid = [axes.index(axis) for axis in GRID_AXES]  # stored axis of each grid axis
     if to_grid != list(range(len(axes))):
         arrays = [np.ascontiguousarray(array.transpose(to_grid)) for array in arrays]

@@ -15,6 +15,7 @@ from torch import Tensor
 from ...structures import NO_GT, GridSpec
 from ..encoders.encoder_output import EncoderOutput
 from ..losses.depth_loss import pad_depth_like_images
+from ..trackers.associators import LaGSAssociator, instances_from_panoptic, relabel
 from ..trackers.pf_track_refiner_loss import grid_pose
 from ..trackers.track_instances import LaGSTrackInstances
 from ..utils import inject_shared
@@ -107,6 +108,11 @@ class LaGS(Base3DDetector):
         refiner: ``PFTrackRefiner`` config (None or ``enabled=False``: no refinement); ``embed_dims``
             and ``num_classes`` (thing classes) come from the decoder.
         refiner_loss: ``PFTrackRefinerLoss`` config (stage-2 training).
+        assoc_head: association-embedding head on the decoded instance queries (CTVIS:
+            ``CTVISEmbedHead``; ``embed_dims`` comes from the decoder); None: the associators compare
+            the decoded queries themselves (MinVIS).
+        assoc_loss: contrastive loss of ``assoc_head`` on clips (``CTVISContrastiveLoss``); set, clip
+            training trains the single-frame model and the head (no track queries).
         data_preprocessor: ``Det3DDataPreprocessor`` (frames) or ``LaGSClipDataPreprocessor`` (clips).
     """
 
@@ -124,6 +130,8 @@ class LaGS(Base3DDetector):
         tracker: dict | None = None,
         refiner: dict | None = None,
         refiner_loss: dict | None = None,
+        assoc_head: dict | None = None,
+        assoc_loss: dict | None = None,
         data_preprocessor: dict | None = None,
         train_cfg: dict | None = None,
         test_cfg: dict | None = None,
@@ -164,6 +172,13 @@ class LaGS(Base3DDetector):
         self.refiner_loss = None
         if refiner_loss is not None:
             self.refiner_loss = MODELS.build(inject_shared(refiner_loss, thing_classes=classes.thing))
+        # Built only when configured, so that every other config draws the same initial weights.
+        self.assoc_head = None
+        if assoc_head is not None:
+            self.assoc_head = MODELS.build(inject_shared(assoc_head, embed_dims=self.decoder.embed_dims))
+        self.assoc_loss = None if assoc_loss is None else MODELS.build(assoc_loss)
+        if (self.assoc_head is None) != (self.assoc_loss is None):
+            raise ValueError('LaGS: assoc_head and assoc_loss go together (CTVIS), set both or neither')
         self.train_cfg = train_cfg
         self.test_cfg = test_cfg
 
@@ -281,6 +296,8 @@ class LaGS(Base3DDetector):
     def loss(self, batch_inputs_dict: dict, batch_data_samples: list, **kwargs) -> dict:
         imgs = batch_inputs_dict['imgs']
         if imgs.dim() == 6:
+            if self.assoc_loss is not None:
+                return self._loss_clips_contrastive(imgs, batch_data_samples)
             return self._loss_clips(imgs, batch_data_samples)
         out = self._forward_frame(imgs, batch_data_samples)
         return self._frame_losses(out, imgs, batch_data_samples)[0]
@@ -353,6 +370,8 @@ class LaGS(Base3DDetector):
         if self.runtime_tracker is None:
             out = self._forward_frame(imgs, batch_data_samples)
             results = self.panoptic_fusion_head(out.decoder, out.encoder.voxel_feats)
+        elif isinstance(self.runtime_tracker, LaGSAssociator):
+            results = [self._predict_associated(imgs, batch_data_samples)]
         else:
             results = [self._predict_tracking(imgs, batch_data_samples)]
         for sample, result in zip(batch_data_samples, results):
@@ -387,3 +406,69 @@ class LaGS(Base3DDetector):
         return self.panoptic_fusion_head(
             out.decoder, out.encoder.voxel_feats, inst_ids=[ids], inst_probs=[probs]
         )[0]
+
+    def _predict_associated(self, imgs: Tensor, samples: list[Det3DDataSample]) -> dict:
+        """One frame of a single-frame model whose ids come from an association baseline.
+
+        The frame is decoded without track queries and merged as a single frame (ids = query
+        index + 1); the associator (``model.tracker``, e.g. ``LaGSMinVISAssociator``) then maps each
+        merged instance to a track id from its voxels, class, pose and decoded query embedding
+        (``inst_queries`` (1, Q, C)).
+        """
+        if len(samples) != 1:
+            raise ValueError(
+                f'association runs one frame at a time, got a batch of {len(samples)}: set '
+                'test_dataloader.batch_size=1 (LaGSSceneSequentialSampler keeps scenes in order)'
+            )
+        sample = samples[0]
+        out = self._forward_frame(imgs, samples)
+        result = self.panoptic_fusion_head(out.decoder, out.encoder.voxel_feats)[0]
+        queries = out.decoder['inst_queries'][0].detach()  # (Q, C)
+        if self.assoc_head is not None:
+            queries = self.assoc_head(queries)
+        queries = queries.float().cpu().numpy()
+        pano_inst = result['pano_inst'].cpu().numpy()
+        present = np.unique(pano_inst[pano_inst > 0])
+        frame, values = instances_from_panoptic(
+            result['pano_sem'].cpu().numpy(),
+            pano_inst,
+            grid_pose(sample).numpy(),
+            bool(_meta(sample, 'sequence_start')),
+            embeddings={int(v): queries[int(v) - 1] for v in present},
+        )
+        ids = self.runtime_tracker.associate(frame)
+        relabelled = relabel(pano_inst, values, ids)
+        result['pano_inst'] = torch.as_tensor(relabelled, device=result['pano_inst'].device)
+        return result
+
+    def _loss_clips_contrastive(self, imgs: Tensor, clips: list) -> dict:
+        """CTVIS training on (B, T, ...) clips: every frame is decoded on its own (no track queries)
+        with the single-frame losses; the association embeddings (``assoc_head`` on the decoded
+        queries the decoder's matching assigned to a GT instance) of each frame are the anchors, those
+        of the clip's other frames the keys (same GT id positive). Losses are averaged over samples
+        and frames; the contrastive one is ``loss_assoc``."""
+        if not isinstance(clips[0], (list, tuple)):
+            raise ValueError('clip inputs (B, T, N, 3, H, W) need data_samples as B lists of T samples')
+        bsz, num_frames = imgs.shape[:2]
+        totals: dict[str, Tensor] = {}
+        for b in range(bsz):
+            embeds, gt_ids = [], []
+            for t, sample in enumerate(clips[b]):
+                out = self._forward_frame(imgs[b, t : t + 1], [sample])
+                losses, assigned_ids = self._frame_losses(out, imgs[b, t : t + 1], [sample])
+                for key, value in losses.items():
+                    totals[key] = totals.get(key, 0.0) + value / (bsz * num_frames)
+                ids = assigned_ids[0].to(imgs.device)
+                matched = ids != NO_GT
+                embeds.append(self.assoc_head(out.decoder['inst_queries'][0][matched]))
+                gt_ids.append(ids[matched])
+            for t in range(num_frames):
+                others = [u for u in range(num_frames) if u != t]
+                loss = self.assoc_loss(
+                    embeds[t],
+                    gt_ids[t],
+                    torch.cat([embeds[u] for u in others]),
+                    torch.cat([gt_ids[u] for u in others]),
+                )
+                totals['loss_assoc'] = totals.get('loss_assoc', 0.0) + loss / (bsz * num_frames)
+        return totals

@@ -1,0 +1,8 @@
+# Baseline of Table I on the paper's setting (LaGS-2s R50, Occ3D-nuScenes), single-frame model:
+# 4D-LCA: voxel IoU with the previous frame after ego-motion compensation, same class.
+# Test (docs/baselines.md): python tools/test.py \
+#   configs/baselines/lca_lags-2s_r50_occ3d-nus-panoptic.py CKPT
+_base_ = ['../lags/lags-2s_r50_8xb1-12e_occ3d-nus-panoptic-stage1.py']
+
+load_from = 'work_dirs/lags-2s_r50_8xb1-12e_occ3d-nus-panoptic-stage1/epoch_12.pth'
+model = dict(tracker=dict(type='LaGSLCAAssociator', iou_thr=0.1))
