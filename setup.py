@@ -78,6 +78,6 @@ if __name__ == '__main__':
         include_package_data=True,
         package_data={'lags': ['.mim/**/*', '.mim/*', 'ops/csrc/*.cpp']},
         install_requires=read_requirements('runtime'),
-        extras_require={'tests': read_requirements('tests')},
+        extras_require={'tests': read_requirements('tests'), 'vis': read_requirements('vis')},
         zip_safe=False,
     )

@@ -4,7 +4,7 @@ Importing ``lags`` registers every component into mmdet3d's registries (configs 
 ``custom_imports=dict(imports=['lags'], allow_failed_imports=False)``).
 """
 
-from . import datasets, engine, evaluation, models, ops, structures  # noqa: F401  (registration)
+from . import apis, datasets, engine, evaluation, models, ops, structures  # noqa: F401  (registration)
 from .version import __version__
 
 __all__ = ['__version__']
