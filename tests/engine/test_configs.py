@@ -83,7 +83,7 @@ def test_full_config_model_builds(path):
     with torch.device('meta'):
         model = MODELS.build(cfg.model)
     assert sum(p.numel() for p in model.parameters()) > 0
-    if cfg.model.get('tracker') is not None:
+    if cfg.model.get('refiner') is not None:  # association baselines track without a refiner
         assert model.refiner.num_classes == len(model.decoder.thing_classes)
 
 
