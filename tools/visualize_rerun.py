@@ -220,11 +220,9 @@ def main(argv: list[str] | None = None) -> str:
     args = parse_args(argv)
     if args.device == 'cpu':
         os.environ.setdefault('CUDA_VISIBLE_DEVICES', '-1')
-    from lags.apis import LaGSInferencer, scene_frames
-    from lags.datasets.file_io import load_info_file
+    from lags.apis import LaGSInferencer, info_file_frames
 
-    root = args.data_root or osp.dirname(osp.abspath(args.ann_file))
-    frames = scene_frames(load_info_file(args.ann_file)['data_list'], root)[: args.frames]
+    frames = info_file_frames(args.ann_file, args.data_root, args.frames)
     inferencer = LaGSInferencer(
         args.config, args.checkpoint, device=args.device, cfg_options=args.cfg_options
     )

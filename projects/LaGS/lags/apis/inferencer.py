@@ -432,9 +432,7 @@ class LaGSInferencer(BaseInferencer):
     def _inputs_to_list(self, inputs: Any) -> list:
         """A frame, a list of frames / info entries, or an info file (``.pkl``) -> frames in order."""
         if isinstance(inputs, str):
-            from ..datasets.file_io import load_info_file
-
-            return scene_frames(load_info_file(inputs)['data_list'], osp.dirname(osp.abspath(inputs)))
+            return info_file_frames(inputs)
         if isinstance(inputs, Mapping):
             inputs = [inputs]
         return [frame_from_info(f) if _is_info(f) else f for f in inputs]
@@ -490,3 +488,17 @@ def scene_frames(infos: Sequence[Mapping], data_root: str) -> list[dict]:
         frames.append(frame_from_info(info, data_root, new_sequence=scene != prev))
         prev = scene
     return frames
+
+
+def info_file_frames(ann_file: str, data_root: str | None = None, limit: int | None = None) -> list[dict]:
+    """The frames of an info file in scene order (see :func:`scene_frames`), the first ``limit``.
+
+    Args:
+        ann_file: the info file (.pkl); its errors name the file.
+        data_root: folder the info file's image paths resolve against; default: the info file's folder.
+        limit: at most this many frames (None: all).
+    """
+    from ..datasets.file_io import load_info_file
+
+    root = data_root or osp.dirname(osp.abspath(ann_file))
+    return scene_frames(load_info_file(ann_file)['data_list'], root)[:limit]
