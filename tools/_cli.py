@@ -1,4 +1,4 @@
-"""Argument handling shared by ``tools/train.py`` and ``tools/test.py``.
+"""Argument handling shared by the tools (``train.py``, ``test.py``, and the inferencer's tools).
 
 Kept free of torch / mmengine imports so that ``--device cpu`` can hide the GPUs before
 mmengine picks its device (it does so when first imported).
@@ -115,3 +115,18 @@ def build_runner(cfg):
     if 'runner_type' not in cfg:
         cfg.runner_type = 'LaGSRunner'
     return RUNNERS.build(cfg)
+
+
+def add_inference_model_args(parser: argparse.ArgumentParser) -> None:
+    """The model arguments of the inferencer's tools: CONFIG, optional CHECKPOINT, --device,
+    --cfg-options."""
+    parser.add_argument('config', help='config file')
+    parser.add_argument('checkpoint', nargs='?', default=None, help='checkpoint (default: fresh weights)')
+    parser.add_argument('--device', default='cpu', help="'cpu', 'cuda' or 'cuda:i'")
+    parser.add_argument('--cfg-options', nargs='+', action=DictAction, metavar='KEY=VALUE')
+
+
+def hide_gpus_for_cpu(device: str) -> None:
+    """``--device cpu`` hides every GPU before torch is imported (the tools import it lazily)."""
+    if device == 'cpu':
+        os.environ.setdefault('CUDA_VISIBLE_DEVICES', '-1')

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import glob
 import inspect
-import os
 import os.path as osp
 import resource
 import statistics
@@ -27,7 +26,7 @@ import sys
 import time
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
-from _cli import DictAction, exit_on_user_errors
+from _cli import add_inference_model_args, exit_on_user_errors, hide_gpus_for_cpu
 
 #: Layouts of prediction files: ours [X, Y, Z] with a marker, the authors' release [Z, Y, X]
 #: ('official'), written where ``save_prediction`` takes a ``layout`` argument.
@@ -38,8 +37,7 @@ KIB = 1024
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description='Online LaGS inference over recorded scenes')
-    parser.add_argument('config', help='config file')
-    parser.add_argument('checkpoint', nargs='?', default=None, help='checkpoint (default: fresh weights)')
+    add_inference_model_args(parser)
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument('--ann-file', help='mmdet3d v2 info file (.pkl) of the scenes to run')
     src.add_argument('--frames', help='folder of per-scene info files (*.pkl) with their images')
@@ -49,11 +47,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         '--rerun', help='also write a Rerun recording (.rrd) of the run (needs the vis extra)'
     )
     parser.add_argument('--data-root', help="folder image paths resolve against (default: the info file's)")
-    parser.add_argument('--device', default='cpu', help="'cpu', 'cuda' or 'cuda:i'")
     parser.add_argument('--max-frames', type=int, default=None, help='stop after this many frames')
-    parser.add_argument(
-        '--cfg-options', nargs='+', action=DictAction, metavar='KEY=VALUE', help='override config entries'
-    )
     return parser.parse_args(argv)
 
 
@@ -78,8 +72,7 @@ def writable_layouts(save_prediction) -> tuple[str, ...]:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
-    if args.device == 'cpu':
-        os.environ.setdefault('CUDA_VISIBLE_DEVICES', '-1')
+    hide_gpus_for_cpu(args.device)
     if not osp.isfile(args.config):
         raise SystemExit(f'config file {args.config!r} does not exist')
     if args.checkpoint is not None and not osp.isfile(args.checkpoint):

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
-from _cli import DictAction
+from _cli import add_inference_model_args, hide_gpus_for_cpu
 
 #: Principal components shown as RGB.
 PCA_COMPONENTS = 3
@@ -131,24 +131,20 @@ def write_frame_pngs(
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description="PNG views of LaGS's latent Gaussians")
-    parser.add_argument('config')
-    parser.add_argument('checkpoint', nargs='?', default=None, help='checkpoint (default: fresh weights)')
+    add_inference_model_args(parser)
     parser.add_argument('--ann-file', required=True, help='mmdet3d v2 info file of the frames')
     parser.add_argument('--out', required=True, help='folder for the PNGs')
     parser.add_argument('--frames', type=int, default=1, help='render the first N frames')
     parser.add_argument(
         '--data-root', help="image paths resolve against it (default: the info file's folder)"
     )
-    parser.add_argument('--device', default='cpu')
     parser.add_argument('--pixel-size', type=float, default=DEFAULT_PIXEL_SIZE_M, help='BEV pixel edge, m')
-    parser.add_argument('--cfg-options', nargs='+', action=DictAction, metavar='KEY=VALUE')
     return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> list[str]:
     args = parse_args(argv)
-    if args.device == 'cpu':
-        os.environ.setdefault('CUDA_VISIBLE_DEVICES', '-1')
+    hide_gpus_for_cpu(args.device)
     from lags.apis import LaGSInferencer, info_file_frames
 
     frames = info_file_frames(args.ann_file, args.data_root, args.frames)
