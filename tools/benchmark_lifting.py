@@ -2,7 +2,7 @@
 
 Paper configuration by default: 6 cameras, 92 depth bins over [1, 45] m, a 20x50 feature map
 (320x800 images at stride 16), 64 context channels, the 200x200x16 grid of 0.4 m voxels. The
-calibration is the real nuScenes keyframe of ``../shared/data/nuscenes-demo`` when it exists (else a
+calibration is the real nuScenes keyframe of the optional fixture folder (``DEMO_DIR``) when it exists (else a
 synthetic ring of six nuScenes-like cameras), with the 320x800 training augmentation (resize 0.5,
 crop 130 rows).
 

@@ -1,8 +1,7 @@
 """Render samples of an info file to PNG: cameras with projected GT boxes, BEVs of the labels.
 
     python tools/visualize_data.py data/synthetic/synthetic_infos_val.pkl --out-dir vis/ --index 0 5
-    python tools/visualize_data.py ../shared/data/nuscenes-demo/n015-2018-07-24-11-22-45+0800.pkl \\
-        --out-dir vis/demo
+    python tools/visualize_data.py data/nuscenes/nuscenes_infos_val.pkl --out-dir vis/nuscenes
 
 Reads v2 info files (ours, or mmdet3d's own such as the nuScenes demo keyframe). Paths in the
 infos are taken relative to ``--data-root`` (default: the info file's folder). Samples with an
