@@ -85,9 +85,3 @@ def test_normalise_and_denormalise_hand_values():
     assert torch.equal(out, expected), 'not clamped, exact for these values'
     assert torch.equal(grid.denormalise(expected), pts)
     assert grid.normalise(pts.double()).dtype == torch.float64
-
-
-def test_check_sequence():
-    assert GridSpec.check_sequence([1, 2, 3], 3, 'voxel_size') == (1.0, 2.0, 3.0)
-    with pytest.raises(ValueError, match='voxel_size needs 3 values'):
-        GridSpec.check_sequence([1, 2], 3, 'voxel_size')

@@ -8,7 +8,7 @@ tracker, refiner), so that the range, voxel size and shape exist in exactly one 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
@@ -120,10 +120,3 @@ class GridSpec:
     def to_dict(self) -> dict:
         """The config form, ``dict(range=..., voxel_size=..., frame=...)``."""
         return dict(range=list(self.range), voxel_size=list(self.voxel_size), frame=self.frame)
-
-    @staticmethod
-    def check_sequence(values: Sequence[float], n: int, name: str) -> tuple[float, ...]:
-        """``values`` as n floats, with an error naming ``name`` otherwise."""
-        if len(values) != n:
-            raise ValueError(f'{name} needs {n} values, got {values}')
-        return tuple(float(v) for v in values)
