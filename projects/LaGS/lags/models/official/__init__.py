@@ -1,0 +1,11 @@
+"""Conversion of the authors' released LaGS checkpoints (Lightning) to this package's state dicts.
+
+Each block of the released model has one mapping module here (``depth_net.py``, ...), a function
+``convert_<block>(state: Mapping[str, Tensor]) -> dict[str, Tensor]`` that takes the block's
+official keys *without* the block prefix and returns our module's keys (relative to that module).
+:mod:`.checkpoint` composes them into the whole-model converter (``tools/convert_official_checkpoint.py``).
+"""
+
+from .common import OfficialKeyError, rename_keys, split_in_proj
+
+__all__ = ['OfficialKeyError', 'rename_keys', 'split_in_proj']
