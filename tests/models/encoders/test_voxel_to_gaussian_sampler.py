@@ -127,3 +127,26 @@ def test_a_coarser_pyramid_level_covers_the_same_grid_range():
     out = sampler(volume)
     assert out['voxel_index'].item() == 7 * 16 + 0 * 2 + 1
     torch.testing.assert_close(out['coords'][0, 0], torch.tensor([2.8, -2.8, 0.4]))
+
+
+def test_test_seed_makes_eval_draws_independent_of_the_global_generator():
+    volume = make_volume()
+    sampler = VoxelToGaussianSampler(num_points=40, grid=GRID, test_seed=7).eval()
+    torch.manual_seed(0)
+    first = sampler(volume)['voxel_index']
+    torch.manual_seed(123)
+    torch.rand(1000)  # other consumers of the global generator change nothing
+    again = sampler(volume)['voxel_index']
+    assert torch.equal(first, again)
+    # The same draw as an explicit generator with that seed; another seed draws other voxels.
+    expected = sampler(volume, generator=torch.Generator().manual_seed(7))['voxel_index']
+    assert torch.equal(first, expected)
+    other = VoxelToGaussianSampler(num_points=40, grid=GRID, test_seed=8).eval()(volume)['voxel_index']
+    assert not torch.equal(first, other)
+    # Training keeps drawing from the global generator.
+    sampler.train()
+    torch.manual_seed(1)
+    a = sampler(volume)['voxel_index']
+    torch.manual_seed(2)
+    b = sampler(volume)['voxel_index']
+    assert not torch.equal(a, b)

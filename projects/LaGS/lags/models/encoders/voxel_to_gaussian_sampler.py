@@ -47,8 +47,10 @@ class VoxelToGaussianSampler(BaseModule):
     Cells with zero priority have zero probability; when fewer than ``num_points`` cells have a
     positive priority, all of those are taken and the rest are drawn uniformly from the zero-priority
     cells. When the pooled grid has fewer cells than ``num_points`` in total, all cells are returned
-    (the point count is then the number of cells). Randomness uses ``generator`` when given, else
-    torch's global generator, so a seed makes it reproducible.
+    (the point count is then the number of cells). Randomness uses ``generator`` when given; else, in
+    eval mode with ``test_seed`` set, a generator seeded with it at every call (so inference does not
+    depend on what else drew from the global generator: ``tools/test.py`` and the online inferencer
+    then sample the same voxels); else torch's global generator.
 
     Args:
         num_points (int): k_s (paper: 8192 fine from V0, 512 coarse from V2).
@@ -57,6 +59,7 @@ class VoxelToGaussianSampler(BaseModule):
             its range, so a voxel's centre is ``min + (index + 0.5) * size / volume shape``.
         train_mode (str): 'multinomial' (paper) or 'topk' while training.
         test_mode (str): the same choice in eval mode ('topk' for deterministic inference).
+        test_seed (int | None): seed of the eval-mode draws (see above); None: the global generator.
     """
 
     def __init__(
@@ -66,6 +69,7 @@ class VoxelToGaussianSampler(BaseModule):
         pool_kernel: int = 2,
         train_mode: str = 'multinomial',
         test_mode: str = 'multinomial',
+        test_seed: int | None = None,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
@@ -79,6 +83,7 @@ class VoxelToGaussianSampler(BaseModule):
         self.grid = GridSpec.coerce(grid)
         self.train_mode = train_mode
         self.test_mode = test_mode
+        self.test_seed = None if test_seed is None else int(test_seed)
 
     def candidates(self, volume: Tensor) -> tuple[Tensor, Tensor]:
         """Pooled priorities and their argmax voxels.
@@ -128,6 +133,8 @@ class VoxelToGaussianSampler(BaseModule):
         prio, cell_voxel = self.candidates(volume)
         k = min(self.num_points, prio.shape[1])
         mode = self.train_mode if self.training else self.test_mode
+        if generator is None and not self.training and self.test_seed is not None and mode != 'topk':
+            generator = torch.Generator(device=volume.device).manual_seed(self.test_seed)
         chosen = torch.stack([self._choose(prio[b], k, mode, generator) for b in range(prio.shape[0])])
         voxel_index = cell_voxel.gather(1, chosen)
         b, c = volume.shape[:2]
