@@ -188,6 +188,23 @@ def test_save_dir_writes_the_offline_format(tmp_path):
     assert not math.isnan(metric.compute_metrics(metric.results)['AQ'])
 
 
+def test_save_layout_official_writes_the_releases_files(tmp_path):
+    frames = random_frames(np.random.default_rng(6), num_sequences=1, num_frames=2)
+    metric = _metric(save_dir=str(tmp_path), save_layout='official')
+    metric.process({}, _samples(frames, as_tensor=True))
+    for seq, t, _, _, ps, pi, _ in frames:
+        path = prediction_path(tmp_path, seq, f'{seq}-tok{t}')
+        raw = np.load(path)
+        assert 'layout' not in raw.files  # the release's files carry no marker
+        np.testing.assert_array_equal(raw['pano_sem'], ps.transpose(2, 1, 0))  # [Z, Y, X]
+        np.testing.assert_array_equal(raw['pano_inst'], np.where(pi == 0, -1, pi).transpose(2, 1, 0))
+        sem, inst = load_prediction(path, ps.shape, layout='official')
+        np.testing.assert_array_equal(sem, ps)
+        np.testing.assert_array_equal(inst, pi)
+    with pytest.raises(ValueError, match='save_layout'):
+        _metric(save_layout='zyx')
+
+
 def test_table_names_come_from_the_dataset_when_not_given():
     metric = Occ4DPanopticMetric(**SMALL_CFG)
     assert metric.class_names == tuple(f'class_{i}' for i in range(6))  # nothing known yet

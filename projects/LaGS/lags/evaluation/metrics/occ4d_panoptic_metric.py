@@ -41,6 +41,7 @@ from ..functional import (
     save_prediction,
     to_percent,
 )
+from ..functional.prediction_io import LAYOUT_AXES
 
 #: Keys every data sample must carry (see the module docstring).
 REQUIRED_KEYS = (
@@ -91,6 +92,9 @@ class Occ4DPanopticMetric(BaseMetric):
         save_dir: if given, every prediction is also written to
             ``<save_dir>/<scene_token>/<token>.npz`` (``pano_sem``, ``pano_inst``), the format of
             ``tools/eval_predictions.py``; each rank writes its own samples.
+        save_layout: ``'ours'`` ([X, Y, Z]) or ``'official'`` ([Z, Y, X], -1 = no instance: the
+            authors' release, so their evaluation scores our predictions); see
+            :func:`lags.evaluation.functional.prediction_io.save_prediction`.
         collect_device, prefix, collect_dir: as in mmengine's ``BaseMetric``.
     """
 
@@ -105,6 +109,7 @@ class Occ4DPanopticMetric(BaseMetric):
         regions: str | Sequence[str] = ('visible',),
         class_names: Sequence[str] | None = None,
         save_dir: str | None = None,
+        save_layout: str = 'ours',
         collect_device: str = 'cpu',
         prefix: str | None = None,
         collect_dir: str | None = None,
@@ -122,7 +127,10 @@ class Occ4DPanopticMetric(BaseMetric):
         self.regions = tuple(dict.fromkeys(regions))
         self._class_names = None if class_names is None else tuple(class_names)
         self.num_classes = num_classes
+        if save_layout not in LAYOUT_AXES:
+            raise ValueError(f'save_layout must be one of {sorted(LAYOUT_AXES)}, got {save_layout!r}')
         self.save_dir = save_dir
+        self.save_layout = save_layout
         self.accumulator_cfg = dict(
             num_classes=num_classes,
             free_label=free_label,
@@ -182,6 +190,7 @@ class Occ4DPanopticMetric(BaseMetric):
                     prediction_path(self.save_dir, scene, token),
                     sample['pred_pano_sem'],
                     sample['pred_pano_inst'],
+                    layout=self.save_layout,
                 )
             self.results.append(dict(scene_token=scene, frame_idx=int(frame_idx), token=token, states=states))
 
