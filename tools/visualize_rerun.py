@@ -11,13 +11,15 @@ where the vehicle was):
 - ``world/grid/pred/class`` and ``world/grid/pred/track``: the predicted non-free voxel centres
   (``Points3D``), coloured by class (the dataset palette) or by track id (a fixed colour per id, the
   same over time; ``class_ids`` hold the class / the id), switch between them in the viewer;
+- ``world/grid/gt/class`` and ``world/grid/gt/track``: the same for the ground truth, when the frame
+  names its label file (``occ_path``: frames read from an info file do; online frames have none);
 - ``world/grid/gaussians/<stream>``: the Gaussians as ``Ellipsoids3D`` (centres, scales, rotations),
   alpha = opacity, coloured by a 3-component PCA of their features;
 - ``world/trajectory``: the ego path so far (``LineStrips3D`` in the global frame);
 - ``cameras/<CAM>/image`` with ``cameras/<CAM>/voxels`` (``Points2D``): each image with the predicted
   voxels projected into it, coloured by class.
 
-Ground-truth voxels are not drawn (online frames carry no labels). Needs the ``vis`` extra
+Needs the ``vis`` extra
 (``rerun-sdk``); importing this module without it raises an ImportError that says so.
 """
 
@@ -54,6 +56,8 @@ IMAGE_POINT_RADIUS_PX = 1.5
 #: Cameras' points closer than this (m) are behind or at the lens and not drawn.
 MIN_DEPTH_M = 0.1
 UINT8_MAX = 255
+#: Label of voxels without ground truth in the Occ3D files (never drawn).
+GT_IGNORE_LABEL = 255
 
 
 def track_colours(ids: np.ndarray) -> np.ndarray:
@@ -127,29 +131,47 @@ class RerunRecorder:
         rec.log('world/grid', rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
         self.trajectory.append(pose[:3, 3].copy())
         rec.log('world/trajectory', rr.LineStrips3D([np.stack(self.trajectory)]))
-        sem, inst = np.asarray(result['pano_sem']), np.asarray(result['pano_inst'])
-        index = np.argwhere(sem != self.free)
+        centres, classes = self._log_volume('pred', result['pano_sem'], result['pano_inst'])
+        if frame.get('occ_path'):
+            self._log_gt(str(frame['occ_path']))
+        gauss = result.get('gaussians')
+        if gauss is not None:
+            self._log_gaussians(gauss)
+        self._log_cameras(frame, result, centres, classes)
+
+    def _log_volume(self, kind: str, pano_sem, pano_inst) -> tuple[np.ndarray, np.ndarray]:
+        """Logs ``world/grid/<kind>/class`` and ``.../track`` of an (X, Y, Z) panoptic volume; returns
+        the drawn voxels' centres (P, 3) and classes (P,)."""
+        sem, inst = np.asarray(pano_sem), np.asarray(pano_inst)
+        index = np.argwhere((sem != self.free) & (sem != GT_IGNORE_LABEL))
         centres = voxel_centres(index, self.grid_range, self.voxel_size)
         classes = sem[tuple(index.T)]
         radius = VOXEL_RADIUS_FRACTION * min(self.voxel_size)
-        rec.log(
-            'world/grid/pred/class',
+        self.rec.log(
+            f'world/grid/{kind}/class',
             rr.Points3D(
                 centres, colors=self.palette[classes % len(self.palette)], radii=radius, class_ids=classes
             ),
         )
         ids = inst[tuple(index.T)]
         things = ids > 0
-        rec.log(
-            'world/grid/pred/track',
+        self.rec.log(
+            f'world/grid/{kind}/track',
             rr.Points3D(
                 centres[things], colors=track_colours(ids[things]), radii=radius, class_ids=ids[things]
             ),
         )
-        gauss = result.get('gaussians')
-        if gauss is not None:
-            self._log_gaussians(gauss)
-        self._log_cameras(frame, result, centres, classes)
+        return centres, classes
+
+    def _log_gt(self, occ_path: str) -> None:
+        """The frame's labels (``semantics`` / ``instances`` (X, Y, Z) of an Occ3D-style .npz)."""
+        from lags.datasets.file_io import load_npz
+
+        data = load_npz(occ_path, what='occupancy labels')
+        for key in ('semantics', 'instances'):
+            if key not in data:
+                raise KeyError(f'{occ_path}: no {key!r} to draw the ground truth (has {sorted(data)})')
+        self._log_volume('gt', data['semantics'], data['instances'])
 
     def _log_gaussians(self, gauss: Mapping) -> None:
         colours = (pca_colours(gauss['features']) * UINT8_MAX).round().astype(np.uint8)

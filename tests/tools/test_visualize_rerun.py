@@ -44,6 +44,8 @@ def test_recording_has_the_entities_and_one_row_per_frame(recording):
         '/world/trajectory',
         '/world/grid/pred/class',
         '/world/grid/pred/track',
+        '/world/grid/gt/class',
+        '/world/grid/gt/track',
         '/world/grid/gaussians/fine',
         '/world/grid/gaussians/coarse',
         '/cameras/CAM_FRONT/image',
@@ -76,6 +78,25 @@ def test_track_colours_are_constant_over_time_and_classes_use_the_palette(record
     for cls, colour in list(zip(classes, class_colours))[:50]:
         r, g, b = OCC3D_NUSCENES_PALETTE[cls]
         assert colour == (r << 24) | (g << 16) | (b << 8) | 255
+
+
+def test_gt_voxels_are_the_label_files_with_stable_track_colours(recording, tmp_path_factory):
+    _, rec, results = recording
+    frames = val_frames(shared_world(tmp_path_factory))[:FRAMES]
+    table = rec.view(index='frame', contents='/world/grid/gt/**').select().read_all()
+    ids = _column(table, '/world/grid/gt/track', 'ClassId')
+    colours = _column(table, '/world/grid/gt/track', 'Color')
+    classes = _column(table, '/world/grid/gt/class', 'ClassId')
+    seen: dict[int, int] = {}
+    for t, frame in enumerate(frames):
+        labels = np.load(frame['occ_path'])
+        sem, inst = labels['semantics'], labels['instances']
+        drawn = (sem != 17) & (sem != 255)
+        assert len(classes[t]) == int(drawn.sum())
+        assert sorted(set(ids[t])) == sorted(set(np.unique(inst[drawn]).tolist()) - {0})
+        for track, colour in zip(ids[t], colours[t]):
+            assert seen.setdefault(track, colour) == colour, track
+    assert set(ids[0]) & set(ids[1])  # a GT object seen in both frames kept its colour
 
 
 def test_track_colours_are_a_function_of_the_id(recording):

@@ -193,7 +193,7 @@ def frame_from_info(info: Mapping, data_root: str = '', new_sequence: bool | Non
     Args:
         info: with ``images`` (name -> ``img_path``, ``cam2img``, ``lidar2cam``, ``cam2ego``),
             ``lidar_points['lidar2ego']``, ``ego2global``, ``timestamp`` (s), optional ``token`` /
-            ``scene_token`` / ``frame_idx``.
+            ``scene_token`` / ``frame_idx`` / ``occ_path`` (kept as ``frame['occ_path']``, resolved).
         data_root: folder the relative image paths resolve against.
         new_sequence: the frame's flag (None: left to the inferencer's scene / time-gap logic).
     """
@@ -216,6 +216,8 @@ def frame_from_info(info: Mapping, data_root: str = '', new_sequence: bool | Non
         token=info.get('token', info.get('sample_idx', '?')),
         scene=info.get('scene_token', info.get('scene_name', 'scene')),
     )
+    if info.get('occ_path'):  # the labels, for viewers (the inferencer does not read them)
+        frame['occ_path'] = osp.join(data_root, info['occ_path'])
     if new_sequence is not None:
         frame['new_sequence'] = bool(new_sequence)
     return frame
