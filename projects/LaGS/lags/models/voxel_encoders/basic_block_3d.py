@@ -12,14 +12,19 @@ class LaGSBasicBlock3D(BaseModule):
 
     mmdet's ``BasicBlock`` is 2D only and mmdet3d has no dense 3D residual block (its 3D blocks
     are sparse-conv ones), so this is written here with mmcv ``ConvModule`` s (``Conv3d`` +
-    configurable norm). The shortcut is the identity when shape is kept, otherwise a 1x1x1
-    convolution with ``stride`` + norm (the projection shortcut of ResNet).
+    configurable norm). The shortcut is the identity when shape is kept, otherwise a
+    ``shortcut_kernel`` ^3 convolution (no bias) with ``stride`` + norm (the projection shortcut of
+    ResNet); ``always_shortcut`` builds that projection even when the shape is kept.
 
     Args:
         in_channels / out_channels: channels in and out.
         stride: stride of the first convolution (and of the projection shortcut).
         norm_cfg: mmcv norm config (``BN3d``).
         with_cp: gradient checkpointing of the block (saves activation memory at 200x200x16).
+        shortcut_kernel: odd kernel size of the projection shortcut (padding ``k // 2``): 1 (ResNet's
+            1x1x1, the default) or 3 (the released LaGS ResNet3d's 3x3x3 ``downsample``).
+        always_shortcut: build the projection shortcut even at stride 1 with equal channels (the
+            released model's first block of every stage); False keeps the identity there.
     """
 
     def __init__(
@@ -30,8 +35,12 @@ class LaGSBasicBlock3D(BaseModule):
         norm_cfg: dict | None = None,
         with_cp: bool = False,
         init_cfg: dict | list | None = None,
+        shortcut_kernel: int = 1,
+        always_shortcut: bool = False,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
+        if shortcut_kernel < 1 or shortcut_kernel % 2 == 0:
+            raise ValueError(f'LaGSBasicBlock3D: shortcut_kernel must be odd and >= 1, got {shortcut_kernel}')
         norm_cfg = dict(type='BN3d') if norm_cfg is None else norm_cfg
         conv_cfg = dict(type='Conv3d')
         self.with_cp = with_cp
@@ -54,12 +63,13 @@ class LaGSBasicBlock3D(BaseModule):
             act_cfg=None,
         )
         self.shortcut = None
-        if stride != 1 or in_channels != out_channels:
+        if always_shortcut or stride != 1 or in_channels != out_channels:
             self.shortcut = ConvModule(
                 in_channels,
                 out_channels,
-                1,
+                shortcut_kernel,
                 stride=stride,
+                padding=shortcut_kernel // 2,
                 conv_cfg=conv_cfg,
                 norm_cfg=norm_cfg,
                 act_cfg=None,

@@ -28,6 +28,11 @@ class VoxelFPN(BaseModule):
         num_blocks / channels / strides: per-stage settings (see above).
         norm_cfg: mmcv norm config (``BN3d``).
         with_cp: gradient checkpointing in every block.
+        shortcut_kernel: kernel size of the projection shortcuts (1: ResNet's 1x1x1, the default;
+            3: the released LaGS ResNet3d's 3x3x3 ``downsample``).
+        always_shortcut: give the first block of every stage a projection shortcut, even where stride 1
+            and equal channels would allow the identity (the released model: True). Later blocks of a
+            stage keep the identity either way.
     """
 
     def __init__(
@@ -39,6 +44,8 @@ class VoxelFPN(BaseModule):
         norm_cfg: dict | None = None,
         with_cp: bool = False,
         init_cfg: dict | list | None = None,
+        shortcut_kernel: int = 1,
+        always_shortcut: bool = False,
     ) -> None:
         if init_cfg is None:
             init_cfg = [
@@ -61,7 +68,17 @@ class VoxelFPN(BaseModule):
         self.stages = nn.ModuleList()
         prev = in_channels
         for blocks, chans, stride in zip(num_blocks, channels, strides):
-            layers = [LaGSBasicBlock3D(prev, chans, stride, norm_cfg=norm_cfg, with_cp=with_cp)]
+            layers = [
+                LaGSBasicBlock3D(
+                    prev,
+                    chans,
+                    stride,
+                    norm_cfg=norm_cfg,
+                    with_cp=with_cp,
+                    shortcut_kernel=shortcut_kernel,
+                    always_shortcut=always_shortcut,
+                )
+            ]
             layers += [
                 LaGSBasicBlock3D(chans, chans, 1, norm_cfg=norm_cfg, with_cp=with_cp)
                 for _ in range(blocks - 1)
