@@ -1,3 +1,4 @@
+from .camera_aware_depth_net import CameraAwareDepthNet, depth_camera_params
 from .depth_bins import depth_bin_centres, depth_bin_edges, depth_to_bin
 from .depth_head import LaGSDepthHead
 from .lss_geometry import lss_frustum_points
@@ -5,6 +6,8 @@ from .lss_view_transformer import LSSViewTransformer
 from .lss_voxel_pool import LSS_POOL_IMPLS, LSSPoolingPlan, build_pooling_plan, lss_voxel_pool
 
 __all__ = [
+    'CameraAwareDepthNet',
+    'depth_camera_params',
     'LSS_POOL_IMPLS',
     'LSSPoolingPlan',
     'LSSViewTransformer',

@@ -9,6 +9,7 @@ from torch import Tensor
 
 from ...structures import GridSpec
 from ..utils import inject_shared
+from .camera_aware_depth_net import depth_camera_params
 from .depth_bins import check_depth_bins, depth_bin_centres
 from .lss_geometry import as_matrix4, lss_frustum_points
 from .lss_voxel_pool import LSS_POOL_IMPLS, LSSPoolingPlan, build_pooling_plan, lss_voxel_pool
@@ -42,6 +43,11 @@ class LSSViewTransformer(BaseModule):
     ``'lid'`` uses linear-increasing widths. The depth head and the depth loss get ``num_bins`` /
     the layout from here (``inject_shared``: a different value in their configs raises, so the bins
     of head, lifting and loss can never differ).
+
+    Camera-aware heads (class attribute ``needs_camera_params = True``, e.g.
+    ``CameraAwareDepthNet``) also get the 17-value camera vector of :func:`depth_camera_params`:
+    the augmented intrinsics (``cam2img`` after ``img_aug_matrix``) and the camera -> output-frame extrinsic
+    (:meth:`cam2frame`; ``frame_aug_matrix`` is not part of it).
 
     Args:
         in_channels: channels of the image feature map fed to the depth head (256).
@@ -132,6 +138,18 @@ class LSSViewTransformer(BaseModule):
             raise ValueError(f'cam2ego must have shape (B, N, 4, 4), got {tuple(mat.shape)}')
         return as_matrix4('cam2ego', mat, tuple(mat.shape[:2]))
 
+    def camera_params(
+        self,
+        cam2img: Tensor,
+        img_aug_matrix: Tensor | None = None,
+        lidar2cam: Tensor | None = None,
+        cam2ego: Tensor | None = None,
+    ) -> Tensor:
+        """The depth head's camera vectors ``(B, N, 17)`` float64 (see :func:`depth_camera_params`)."""
+        return depth_camera_params(
+            cam2img, self.cam2frame(lidar2cam=lidar2cam, cam2ego=cam2ego), img_aug_matrix
+        )
+
     def get_geometry(
         self,
         feat_size: tuple[int, int],
@@ -199,7 +217,11 @@ class LSSViewTransformer(BaseModule):
             raise ValueError(
                 f'LSSViewTransformer expects img_feats (B, N, C, h, w), got {tuple(img_feats.shape)}'
             )
-        depth, context = self.depth_head(img_feats)
+        if getattr(self.depth_head, 'needs_camera_params', False):
+            camera = self.camera_params(cam2img, img_aug_matrix, lidar2cam=lidar2cam, cam2ego=cam2ego)
+            depth, context = self.depth_head(img_feats, camera.to(img_feats.device))
+        else:
+            depth, context = self.depth_head(img_feats)
         if plan is None:
             plan = self.build_plan(
                 tuple(img_feats.shape[-2:]),
