@@ -40,6 +40,11 @@ load_occ_gt = dict(
     type='LaGSLoadOccPanopticGT', grid_shape=grid_shape, num_classes=num_classes, backend_args=backend_args
 )
 to_grid_frame = dict(type='LaGSGridFrame', frame=grid_frame)
+# Training drops the boxes whose instance owns no camera-visible voxel, and resamples a frame left
+# without boxes (the release's DropLabelsWithoutOccupancy(mask=camera) + DropSamplesWithoutGtBoxes).
+drop_invisible_instances = dict(
+    type='LaGSDropInstancesWithoutOccupancy', mask_key='mask_camera', min_voxels=1, drop_empty=True
+)
 pack_inputs = dict(type='LaGSPackOccInputs')
 
 train_pipeline = [
@@ -49,6 +54,7 @@ train_pipeline = [
     depth_targets,
     load_occ_gt,
     to_grid_frame,
+    drop_invisible_instances,
     pack_inputs,
 ]
 test_pipeline = [
@@ -60,9 +66,29 @@ test_pipeline = [
     to_grid_frame,
     pack_inputs,
 ]
-# Stage 2 trains on 3-frame clips without augmentation:
-# `train_dataloader = dict(dataset=clip_train_dataset)`.
-clip_train_dataset = dict(num_frames=3, pipeline=test_pipeline)
+# Stage 2 trains on 3-frame clips (`train_dataloader = dict(dataset=clip_train_dataset)`). As in the
+# release, it keeps the random scale / crop of stage 1 but neither flips nor rotates; the labels are
+# filtered as in stage 1.
+# TODO(release): the release draws ONE scale and crop per sample, shared by all cameras and frames;
+# LaGSImageAug draws them per camera and the pipeline runs per frame.
+clip_image_aug = dict(
+    type='LaGSImageAug',
+    final_size=image_size,
+    resize_range=train_image_aug['resize_range'],
+    flip_prob=0.0,
+    rotate_range=(0.0, 0.0),
+)
+clip_train_pipeline = [
+    load_points,
+    load_images,
+    clip_image_aug,
+    depth_targets,
+    load_occ_gt,
+    to_grid_frame,
+    drop_invisible_instances,
+    pack_inputs,
+]
+clip_train_dataset = dict(num_frames=3, pipeline=clip_train_pipeline)
 
 train_dataloader = dict(
     batch_size=1,

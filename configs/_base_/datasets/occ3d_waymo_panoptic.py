@@ -27,7 +27,7 @@ load_images = dict(
 train_image_aug = dict(
     type='LaGSImageAug',
     final_size=image_size,
-    resize_range=(0.35, 0.45),
+    resize_range=(0.345, 0.41),  # the release's RandomScaleAndCropImages(scale=[0.345, 0.41])
     flip_prob=0.5,
     rotate_range=(-5.4, 5.4),
 )
@@ -37,6 +37,7 @@ load_occ_gt = dict(
 )
 to_grid_frame = dict(type='LaGSGridFrame', frame=grid_frame)
 _shared_depth = {{_base_.depth_targets}}
+_shared_drop = {{_base_.drop_invisible_instances}}
 _shared_pack = {{_base_.pack_inputs}}
 train_pipeline = [
     load_points,
@@ -45,6 +46,7 @@ train_pipeline = [
     _shared_depth,
     load_occ_gt,
     to_grid_frame,
+    _shared_drop,
     _shared_pack,
 ]
 test_pipeline = [
@@ -56,7 +58,25 @@ test_pipeline = [
     to_grid_frame,
     _shared_pack,
 ]
-clip_train_dataset = dict(num_frames=3, pipeline=test_pipeline)
+# Stage 2: the stage-1 random scale / crop without flip and rotation, labels filtered (see nuScenes).
+clip_image_aug = dict(
+    type='LaGSImageAug',
+    final_size=image_size,
+    resize_range=train_image_aug['resize_range'],
+    flip_prob=0.0,
+    rotate_range=(0.0, 0.0),
+)
+clip_train_pipeline = [
+    load_points,
+    load_images,
+    clip_image_aug,
+    _shared_depth,
+    load_occ_gt,
+    to_grid_frame,
+    _shared_drop,
+    _shared_pack,
+]
+clip_train_dataset = dict(num_frames=3, pipeline=clip_train_pipeline)
 train_dataloader = dict(
     dataset=dict(
         type=dataset_type, data_root=data_root, ann_file='waymo_infos_train.pkl', camera_names=camera_names,

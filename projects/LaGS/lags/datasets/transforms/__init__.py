@@ -7,6 +7,7 @@ and in docs/data.md.
 """
 
 from .depth_map import LaGSPointsToDepth, points_to_depth_maps
+from .filter_instances import LaGSDropInstancesWithoutOccupancy
 from .formatting import LaGSPackOccInputs
 from .grid_frame import LaGSGridFrame
 from .image_aug import LaGSImageAug
@@ -15,6 +16,7 @@ from .loading_occ import LaGSLoadOccPanopticGT
 
 __all__ = [
     'NUSCENES_CAMERA_NAMES',
+    'LaGSDropInstancesWithoutOccupancy',
     'LaGSGridFrame',
     'LaGSImageAug',
     'LaGSLoadMultiViewImages',

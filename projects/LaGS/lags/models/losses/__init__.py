@@ -2,3 +2,4 @@ from .ctvis_contrastive_loss import CTVISContrastiveLoss  # noqa: F401
 from .depth_loss import LaGSDepthLoss  # noqa: F401
 from .gaussian_semantic_loss import GaussianSemanticLoss  # noqa: F401
 from .panoptic_criterion import LaGSPanopticCriterion  # noqa: F401
+from .voxel_ce_loss import LaGSVoxelCELoss  # noqa: F401

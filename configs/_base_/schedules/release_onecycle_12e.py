@@ -1,0 +1,77 @@
+# The training recipe of the authors' release (config/experiment/lags/optimizer/default.yaml and the
+# per-experiment files), both stages and both datasets: 12 epochs, 8 GPUs x 1 sample.
+# - AdamW lr 2e-4 (image backbone 2e-5 via lr_mult), weight decay 0.01, gradient clipping 35 (the
+#   release clips in stage 1 only: stage-2 configs set `optim_wrapper = dict(clip_grad=None)`).
+# - OneCycle stepped once per EPOCH: total_steps = max_epochs + 1, pct_start = 1 / max_epochs (so the
+#   rising phase is a single step and epoch 0 runs at the peak), cosine, div_factor 1 (starts at the
+#   peak), final_div_factor 1e3, each parameter group peaking at its own lr.
+# - chained with a linear warm-up over the first 500 ITERATIONS from 1/3 of the lr: mmengine's
+#   LinearLR multiplies the current lr, and its factor reaches 1 at step end - begin - 1, so `end` is
+#   warmup_iters + 1 for the release's torch LinearLR(total_iters=500).
+# - EMA of the weights AND buffers (BN statistics), decay 0.999, from step 3000 on, via mmengine's
+#   EMAHook (momentum = 1 - decay). mmengine copies the weights into the average while
+#   `iter + 1 < begin_iter` and copies once more on the first update, so begin_iter = 3001 makes the
+#   first averaging step iteration 3001 after a copy at iteration 3000 (0-based), as the release's
+#   EMAWeightAveraging(update_starting_at_step=3000) does.
+# - SyncBN when distributed (mmengine converts the model when `sync_bn` is set and DDP is on).
+# The seed (3407) and cudnn benchmark of the release belong to the paper configs' body:
+# `randomness = dict(seed=3407, deterministic=False)`, `env_cfg = dict(cudnn_benchmark=True)`
+# (default_runtime.py defines both keys, and mmengine refuses a key defined by two bases).
+lr = 2e-4
+backbone_lr_mult = 0.1
+max_epochs = 12
+warmup_iters = 500
+warmup_start_factor = 1.0 / 3.0
+onecycle_div_factor = 1.0
+onecycle_final_div_factor = 1e3
+ema_decay = 0.999
+ema_begin_iter = 3000
+
+optim_wrapper = dict(
+    type='LaGSBF16OptimWrapper',
+    optimizer=dict(type='AdamW', lr=lr, weight_decay=0.01),
+    paramwise_cfg=dict(custom_keys=dict(img_backbone=dict(lr_mult=backbone_lr_mult))),
+    clip_grad=dict(max_norm=35, norm_type=2),
+)
+
+param_scheduler = [
+    # epoch-based: ParamSchedulerHook steps it after every epoch (the release's `Stepped` wrapper)
+    dict(
+        type='LaGSOneCycleLR',
+        total_steps=max_epochs + 1,
+        pct_start=1.0 / max_epochs,
+        anneal_strategy='cos',
+        div_factor=onecycle_div_factor,
+        final_div_factor=onecycle_final_div_factor,
+        begin=0,
+        end=max_epochs,
+        by_epoch=True,
+    ),
+    # iteration-based, chained on top (multiplies the lr the OneCycle set)
+    dict(
+        type='LinearLR',
+        start_factor=warmup_start_factor,
+        end_factor=1.0,
+        begin=0,
+        end=warmup_iters + 1,
+        by_epoch=False,
+    ),
+]
+
+custom_hooks = [
+    dict(
+        type='EMAHook',
+        ema_type='ExponentialMovingAverage',
+        momentum=1.0 - ema_decay,
+        update_buffers=True,
+        begin_iter=ema_begin_iter + 1,
+    )
+]
+
+sync_bn = 'torch'
+
+train_cfg = dict(type='EpochBasedTrainLoop', max_epochs=max_epochs, val_interval=max_epochs)
+val_cfg = dict(type='ValLoop')
+test_cfg = dict(type='TestLoop')
+
+auto_scale_lr = dict(enable=False, base_batch_size=8)
