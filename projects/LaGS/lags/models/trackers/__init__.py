@@ -11,6 +11,8 @@ from .associators import (
 from .ego_motion import propagate_points, relative_pose, rotate_xy, transform_boxes, transform_points
 from .pf_track_refiner import PFTrackRefiner
 from .pf_track_refiner_loss import PFTrackRefinerLoss
+from .pf_track_st_reasoner import PFTrackSTReasoner, STReasonerOutput, time_stamp_encoding
+from .released_box_code import boxes_to_released_code, released_code_to_boxes
 from .runtime_tracker import LaGSRuntimeTracker, LaGSTrackerOutput
 from .track_instances import LaGSTrackInstances
 
@@ -28,6 +30,11 @@ __all__ = [
     'LaGSTrackerOutput',
     'PFTrackRefiner',
     'PFTrackRefinerLoss',
+    'PFTrackSTReasoner',
+    'STReasonerOutput',
+    'boxes_to_released_code',
+    'released_code_to_boxes',
+    'time_stamp_encoding',
     'propagate_points',
     'relative_pose',
     'rotate_xy',

@@ -11,11 +11,17 @@ Written from the description of PF-Track (Pang et al., CVPR 2023) that LaGS adop
   first step and coasts an unseen track along the remaining ones.
 
 Attention, FFN and MLP blocks are mmcv's / mmdet's; only their arrangement is specific.
+
+``variant='released'`` swaps this compact design for the block of the authors' released stage-2
+checkpoints (:class:`.PFTrackSTReasoner`, PF-Track's reasoner as LaGS configures it): it needs the
+decoder's query positional embedding (``forward(instances, query_pos)``), replaces (rather than
+adds to) the decoder's logits and box, and predicts a metric xyz motion per future step, of which the
+track state keeps xy.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import torch
 from mmcv.cnn.bricks.transformer import FFN, MultiheadAttention
@@ -27,7 +33,11 @@ from torch import Tensor, nn
 from ...structures import GridSpec
 from ..decoders.positional_encoding import sine_encoding
 from ..task_modules.box_coder_3d import BOX_CODE_SIZE, decode_boxes_3d, encode_boxes_3d
+from .pf_track_st_reasoner import RELEASED_PC_RANGE, PFTrackSTReasoner
+from .released_box_code import RELEASED_CENTRE_DIMS, RELEASED_CODE_SIZE, released_code_to_boxes
 from .track_instances import LaGSTrackInstances
+
+VARIANTS = ('compact', 'released')
 
 
 class _TrackReasoningLayer(nn.Module):
@@ -87,6 +97,14 @@ class PFTrackRefiner(BaseModule):
         dropout: dropout of attentions and FFNs.
         enabled: False switches the refiner off (the paper's ablation): ``forward`` returns its input
             unchanged and no future is predicted, so the tracker moves tracks by velocity * dt.
+        variant: ``'compact'`` (this design) or ``'released'`` (the released checkpoints' block,
+            :class:`.PFTrackSTReasoner` under ``self.reasoner``; its layers follow ``num_heads``,
+            ``ffn_dims``, ``num_history_layers`` / ``num_future_layers``, ``num_reg_fcs`` and
+            ``dropout``; ``pos_num_feats`` is unused). Released values: ``ffn_dims=1024``, the
+            other defaults (``num_heads=8``, 2 + 2 layers, ``num_reg_fcs=2``, ``dropout=0.1``).
+        pc_range: ``'released'`` only: [x0, y0, z0, x1, y1, z1] metres (grid frame) over which the
+            released block normalises reference points (released: [-51.2, -51.2, -1, 51.2, 51.2, 5.4]).
+        time_temperature: ``'released'`` only: wavelength base of its time-stamp encoding.
     """
 
     def __init__(
@@ -104,6 +122,9 @@ class PFTrackRefiner(BaseModule):
         num_reg_fcs: int = 2,
         dropout: float = 0.1,
         enabled: bool = True,
+        variant: str = 'compact',
+        pc_range: Sequence[float] = RELEASED_PC_RANGE,
+        time_temperature: float = 10000.0,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
@@ -112,6 +133,9 @@ class PFTrackRefiner(BaseModule):
                 'PFTrackRefiner needs num_history, num_future, num_history_layers, num_future_layers >= 1, '
                 f'got {num_history}, {num_future}, {num_history_layers}, {num_future_layers}'
             )
+        if variant not in VARIANTS:
+            raise ValueError(f'PFTrackRefiner variant must be one of {VARIANTS}, got {variant!r}')
+        self.variant = variant
         self.enabled = bool(enabled)
         self.embed_dims = embed_dims
         self.num_history = num_history
@@ -120,6 +144,24 @@ class PFTrackRefiner(BaseModule):
         self.pos_num_feats = pos_num_feats
         self.grid = GridSpec.coerce(grid)
         if not self.enabled:
+            return
+        if variant == 'released':
+            self.reasoner = PFTrackSTReasoner(
+                embed_dims=embed_dims,
+                num_heads=num_heads,
+                ffn_dims=ffn_dims,
+                num_history_layers=num_history_layers,
+                num_future_layers=num_future_layers,
+                num_history=num_history,
+                num_future=num_future,
+                num_classes=num_classes,
+                code_size=RELEASED_CODE_SIZE,
+                centre_dims=RELEASED_CENTRE_DIMS,
+                num_reg_fcs=num_reg_fcs,
+                pc_range=pc_range,
+                time_temperature=time_temperature,
+                dropout=dropout,
+            )
             return
         self.pos_mlp = MLP(3 * pos_num_feats, embed_dims, embed_dims, 2)
         self.time_embed = nn.Embedding(num_history, embed_dims)  # slot 0 oldest, H-1 current
@@ -138,7 +180,7 @@ class PFTrackRefiner(BaseModule):
 
     def init_weights(self) -> None:
         super().init_weights()
-        if self.enabled:
+        if self.enabled and self.variant == 'compact':
             # The class head refines the decoder's logits as a residual (as the box head refines its
             # box): zero at initialisation, so a fresh refiner keeps the decoder's scores, which the
             # tracker's birth / output thresholds act on from the first stage-2 iteration.
@@ -164,11 +206,13 @@ class PFTrackRefiner(BaseModule):
         points01 = (centres - lo) / size
         return self.pos_mlp(sine_encoding(points01, self.pos_num_feats).to(centres.dtype))
 
-    def forward(self, instances: LaGSTrackInstances) -> LaGSTrackInstances:
+    def forward(self, instances: LaGSTrackInstances, query_pos: Tensor | None = None) -> LaGSTrackInstances:
         """Refines one sample's queries (tracks and new detections alike).
 
         Args:
             instances: Q queries as decoded this frame, with their history of earlier frames.
+            query_pos: (Q, C) the decoder's positional embedding of these queries; required by
+                ``variant='released'`` (its cross-track attention uses it), ignored by ``'compact'``.
 
         Returns:
             the same queries with the history rolled (current frame in the last slot, holding the
@@ -182,6 +226,8 @@ class PFTrackRefiner(BaseModule):
         num = len(instances)
         if num == 0:
             return instances
+        if self.variant == 'released':
+            return self._forward_released(instances, query_pos)
         query, boxes = instances.query, instances.boxes
         memory = torch.cat([instances.hist_query[:, 1:], query[:, None]], 1)  # (Q, H, C)
         mem_boxes = torch.cat([instances.hist_boxes[:, 1:], boxes[:, None]], 1)  # (Q, H, 9)
@@ -217,5 +263,40 @@ class PFTrackRefiner(BaseModule):
             hist_boxes=mem_boxes,
             hist_valid=mem_valid,
             future_motion=future,
+            future_valid=torch.ones_like(instances.future_valid),
+        )
+
+    def _forward_released(
+        self, instances: LaGSTrackInstances, query_pos: Tensor | None
+    ) -> LaGSTrackInstances:
+        """``variant='released'``: the history rolls (this frame's decoded query in the newest slot),
+        the reasoner refines every query (all have a newest slot) and predicts F metric steps."""
+        num = len(instances)
+        if query_pos is None or query_pos.shape != instances.query.shape:
+            got = None if query_pos is None else tuple(query_pos.shape)
+            raise ValueError(
+                "PFTrackRefiner(variant='released') needs query_pos, the decoder's (Q, C) query positional "
+                f'embedding, of shape {tuple(instances.query.shape)}; got {got}'
+            )
+        query = instances.query
+        memory = torch.cat([instances.hist_query[:, 1:], query[:, None]], 1)  # (Q, H, C)
+        mem_valid = torch.cat([instances.hist_valid[:, 1:], instances.hist_valid.new_ones(num, 1)], 1)
+        # Both ranges in the queries' dtype (float32-rounded 6.4 / 5.4 would offset float64 runs).
+        grid_lo = self.grid.min_tensor(query.device, query.dtype)
+        grid_size = self.grid.size_tensor(query.device, query.dtype)
+        pc = torch.tensor(self.reasoner.pc_range, dtype=query.dtype, device=query.device)
+        ref_pc = (grid_lo + instances.ref_points * grid_size - pc[:3]) / (pc[3:] - pc[:3])
+        out = self.reasoner(query, query_pos.to(query), ref_pc, memory, ~mem_valid)
+        boxes = released_code_to_boxes(out.box_code)
+        return instances.replace(
+            query=out.query,
+            cls_logits=out.cls_logits,
+            scores=out.scores,
+            boxes=boxes,
+            ref_points=(boxes[:, :3] - grid_lo) / grid_size,
+            hist_query=out.memory,
+            hist_boxes=torch.cat([instances.hist_boxes[:, 1:], boxes[:, None]], 1),
+            hist_valid=mem_valid,
+            future_motion=out.motion[..., :2],
             future_valid=torch.ones_like(instances.future_valid),
         )

@@ -25,6 +25,8 @@ from ..task_modules.box_coder_3d import BOX_CODE_SIZE, encode_boxes_3d
 from .ego_motion import relative_pose, transform_points
 from .track_instances import LaGSTrackInstances
 
+TRAJ_NORMALIZERS = ('valid_steps', 'all_values')
+
 
 def grid_pose(sample) -> Tensor:
     """(4, 4) float64 pose of the sample's grid frame in the global frame (``grid2global``, written
@@ -56,6 +58,9 @@ class PFTrackRefinerLoss(nn.Module):
             L1Loss weight 0.25, L1Loss weight 0.5).
         box_code_weights: per-value weights of the box L1 over the 10 codes (velocity 0.2, as the
             decoder criterion).
+        traj_normalizer: what the summed trajectory L1 is divided by: ``'valid_steps'`` (default: the
+            supervised (query, step) pairs over all ranks) or ``'all_values'`` (every predicted value,
+            Q x F x 2, unsupervised ones counting as zero error; the released LaGS training).
     """
 
     def __init__(
@@ -65,8 +70,12 @@ class PFTrackRefinerLoss(nn.Module):
         box_loss: dict,
         traj_loss: dict,
         box_code_weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2),
+        traj_normalizer: str = 'valid_steps',
     ) -> None:
         super().__init__()
+        if traj_normalizer not in TRAJ_NORMALIZERS:
+            raise ValueError(f'traj_normalizer must be one of {TRAJ_NORMALIZERS}, got {traj_normalizer!r}')
+        self.traj_normalizer = traj_normalizer
         if len(box_code_weights) != BOX_CODE_SIZE:
             raise ValueError(f'box_code_weights needs {BOX_CODE_SIZE} values, got {len(box_code_weights)}')
         self.thing_classes = tuple(int(c) for c in thing_classes)
@@ -195,7 +204,10 @@ class PFTrackRefinerLoss(nn.Module):
         )
 
         step_ok = gt_future_valid & pos[:, None]  # (Q, F)
-        n_steps = reduce_mean(step_ok.sum().to(future_motion.dtype)).clamp(min=1.0)
+        if self.traj_normalizer == 'valid_steps':
+            n_steps = reduce_mean(step_ok.sum().to(future_motion.dtype)).clamp(min=1.0)
+        else:
+            n_steps = future_motion.new_tensor(float(max(future_motion.numel(), 1)))
         step_w = step_ok[..., None].to(future_motion.dtype).expand_as(future_motion)
         loss_traj = (
             self.traj_loss(future_motion, gt_future.to(future_motion.dtype), step_w, reduction_override='sum')
