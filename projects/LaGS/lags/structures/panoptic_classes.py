@@ -1,8 +1,11 @@
 """``PanopticClasses``: the one mapping between dataset classes and the decoder's logits.
 
-The decoder has one logit per thing class (instance queries) and one per stuff class (semantic
-queries); ``free`` has none (it is "no mask fires"). The criterion, the panoptic fusion and the
-refiner loss all translate between dataset classes and logit indices through this one object.
+The decoder has one logit per thing class (instance queries) and one per *semantic* class
+(semantic queries). By default (the paper's text) the semantic classes are the stuff classes and
+``free`` has no logit (it is "no mask fires"); the released models instead classify their semantic
+queries over every class, thing classes and ``free`` included (nuScenes 18, Waymo 16 logits). The
+criterion, the panoptic fusion and the refiner loss all translate between dataset classes and logit
+indices through this one object.
 """
 
 from __future__ import annotations
@@ -30,17 +33,22 @@ def thing_logit_index(labels: Tensor, thing_classes: Sequence[int]) -> Tensor:
 
 @dataclass(frozen=True)
 class PanopticClasses:
-    """Thing / stuff / free classes of a dataset.
+    """Thing / stuff / free classes of a dataset and the classes of the semantic-query logits.
 
     Attributes:
         thing: dataset class of each instance-query logit (nuScenes: 1..10).
-        stuff: dataset class of each semantic-query logit (nuScenes: 0, 11..16).
+        stuff: the amorphous classes (nuScenes: 0, 11..16).
         free: the free class (nuScenes: 17).
+        semantic: dataset class of each semantic-query logit, in logit order. ``None`` (the default)
+            means ``stuff`` (the paper's text); the released models use every class in dataset
+            order, ``free`` included (nuScenes ``tuple(range(18))``, Waymo ``tuple(range(16))``).
+            Every stuff class must have a semantic logit; thing classes and ``free`` may.
     """
 
     thing: tuple[int, ...]
     stuff: tuple[int, ...]
     free: int
+    semantic: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         thing = tuple(int(c) for c in self.thing)
@@ -53,14 +61,34 @@ class PanopticClasses:
                 f'thing_classes {thing}, stuff_classes {stuff} and free_label {free} must be disjoint, '
                 'non-negative dataset classes'
             )
+        semantic = stuff if self.semantic is None else tuple(int(c) for c in self.semantic)
+        known = set(thing) | set(stuff) | {free}
+        if len(set(semantic)) != len(semantic) or not set(semantic) <= known:
+            raise ValueError(
+                f'semantic_classes {semantic} must not repeat a class and may only hold thing_classes '
+                f'{thing}, stuff_classes {stuff} or free_label {free}'
+            )
+        missing = [c for c in stuff if c not in semantic]
+        if missing:
+            raise ValueError(
+                f'semantic_classes {semantic} lack the stuff classes {missing}: only semantic queries '
+                'can label stuff'
+            )
         object.__setattr__(self, 'thing', thing)
         object.__setattr__(self, 'stuff', stuff)
         object.__setattr__(self, 'free', free)
+        object.__setattr__(self, 'semantic', semantic)
 
     @classmethod
-    def of(cls, thing: Sequence[int], stuff: Sequence[int], free: int) -> PanopticClasses:
-        """Builds from any sequences (config lists or tuples)."""
-        return cls(tuple(thing), tuple(stuff), free)
+    def of(
+        cls,
+        thing: Sequence[int],
+        stuff: Sequence[int],
+        free: int,
+        semantic: Sequence[int] | None = None,
+    ) -> PanopticClasses:
+        """Builds from any sequences (config lists or tuples); ``semantic=None`` means ``stuff``."""
+        return cls(tuple(thing), tuple(stuff), free, None if semantic is None else tuple(semantic))
 
     @property
     def num_thing(self) -> int:
@@ -69,8 +97,13 @@ class PanopticClasses:
 
     @property
     def num_stuff(self) -> int:
-        """K_s: semantic-query logits."""
+        """Number of stuff classes (the semantic-query logits when ``semantic`` is the default)."""
         return len(self.stuff)
+
+    @property
+    def num_semantic(self) -> int:
+        """K_s: semantic-query logits; also their "background" (no class) index."""
+        return len(self.semantic)
 
     def thing_index(self, labels: Tensor) -> Tensor:
         """Dataset classes (any shape, int) -> thing-logit index; ``num_thing`` for non-thing classes."""
@@ -85,5 +118,14 @@ class PanopticClasses:
         return torch.as_tensor(self.thing, dtype=torch.long, device=index.device)[index.long()]
 
     def stuff_label(self, index: Tensor) -> Tensor:
-        """Stuff-logit indices (in [0, K_s)) -> dataset classes."""
+        """Indices into ``stuff`` (in [0, num_stuff)) -> dataset classes."""
         return torch.as_tensor(self.stuff, dtype=torch.long, device=index.device)[index.long()]
+
+    def semantic_label(self, index: Tensor) -> Tensor:
+        """Semantic-logit indices (in [0, K_s)) -> dataset classes."""
+        return torch.as_tensor(self.semantic, dtype=torch.long, device=index.device)[index.long()]
+
+    def semantic_index(self, labels: Tensor) -> Tensor:
+        """Dataset classes (any shape, int) -> semantic-logit index; ``num_semantic`` for classes
+        without a semantic logit."""
+        return thing_logit_index(labels, self.semantic)

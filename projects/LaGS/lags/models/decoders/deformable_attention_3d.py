@@ -35,6 +35,11 @@ class LaGSDeformableAttention3D(BaseModule):
         num_points: sampling points per head (paper: 4).
         init_offset_scale: initial offset radius in voxels of the point ``p`` (times ``p + 1``).
         dropout: dropout on the output.
+        offset_unit: voxels per predicted offset unit (1.0; the released LaGS model: 0.5, its offsets are
+            divided by the volume size in [-1, 1] grid space, i.e. one unit is half a voxel).
+        value_proj_bias: give the value projection a bias. A bias does not commute with the zero padding
+            of samples outside the volume, so the volume is then projected *before* sampling (as the
+            released model's 1x1x1 Conv3d ``value_proj`` does).
     """
 
     def __init__(
@@ -44,18 +49,24 @@ class LaGSDeformableAttention3D(BaseModule):
         num_points: int = 4,
         init_offset_scale: float = 1.0,
         dropout: float = 0.0,
+        offset_unit: float = 1.0,
+        value_proj_bias: bool = False,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
+        if offset_unit <= 0:
+            raise ValueError(f'offset_unit must be > 0, got {offset_unit}')
         if embed_dims % num_heads != 0:
             raise ValueError(f'embed_dims ({embed_dims}) must be divisible by num_heads ({num_heads})')
         self.embed_dims = embed_dims
         self.num_heads = num_heads
         self.num_points = num_points
         self.init_offset_scale = init_offset_scale
+        self.offset_unit = offset_unit
+        self.project_before_sampling = value_proj_bias
         self.sampling_offsets = nn.Linear(embed_dims, num_heads * num_points * 3)
         self.attention_weights = nn.Linear(embed_dims, num_heads * num_points)
-        self.value_proj = nn.Linear(embed_dims, embed_dims, bias=False)
+        self.value_proj = nn.Linear(embed_dims, embed_dims, bias=value_proj_bias)
         self.output_proj = nn.Linear(embed_dims, embed_dims)
         self.dropout = nn.Dropout(dropout)
         self._reset_offsets()
@@ -106,13 +117,26 @@ class LaGSDeformableAttention3D(BaseModule):
         offsets = self.sampling_offsets(q).view(bsz, num_q, heads, points, 3)
         weights = self.attention_weights(q).view(bsz, num_q, heads, points).softmax(-1)
         grid_xyz = volume.new_tensor(volume.shape[2:])  # (X, Y, Z)
-        loc = reference_points[:, :, None, None, :] + offsets / grid_xyz  # [B, Q, H, P, 3] in [0, 1]
+        # [B, Q, H, P, 3] in [0, 1]
+        loc = reference_points[:, :, None, None, :] + offsets * self.offset_unit / grid_xyz
         # grid_sample on (B, C, D=X, H=Y, W=Z) takes its last grid axis as (w, h, d) = (z, y, x) in
         # [-1, 1]; with align_corners=False, -1 and 1 are the outer faces of the grid, like 0 and 1.
         grid = (loc.flip(-1) * 2.0 - 1.0).reshape(bsz, 1, num_q, heads * points, 3)
-        sampled = F.grid_sample(volume, grid.to(volume.dtype), mode='bilinear', align_corners=False)
-        sampled = sampled.view(bsz, chans, num_q, heads, points)  # [B, C, Q, H, P]
-        w_value = self.value_proj.weight.view(heads, head_dims, chans)
-        values = torch.einsum('bcqhp,hdc->bqhpd', sampled, w_value)  # [B, Q, H, P, C/H]
+        if self.project_before_sampling:
+            projected = torch.einsum('bcxyz,oc->boxyz', volume, self.value_proj.weight)
+            projected = projected + self.value_proj.bias.view(1, chans, 1, 1, 1)
+            # Each head samples its own channels at its own points: heads folded into the batch.
+            per_head = projected.reshape(bsz * heads, head_dims, *volume.shape[2:])
+            head_grid = grid.view(bsz, num_q, heads, points, 3).transpose(1, 2)
+            head_grid = head_grid.reshape(bsz * heads, 1, num_q, points, 3)
+            sampled = F.grid_sample(
+                per_head, head_grid.to(volume.dtype), mode='bilinear', align_corners=False
+            )
+            values = sampled.view(bsz, heads, head_dims, num_q, points).permute(0, 3, 1, 4, 2)
+        else:
+            sampled = F.grid_sample(volume, grid.to(volume.dtype), mode='bilinear', align_corners=False)
+            sampled = sampled.view(bsz, chans, num_q, heads, points)  # [B, C, Q, H, P]
+            w_value = self.value_proj.weight.view(heads, head_dims, chans)
+            values = torch.einsum('bcqhp,hdc->bqhpd', sampled, w_value)  # [B, Q, H, P, C/H]
         out = (values * weights[..., None]).sum(3).reshape(bsz, num_q, chans)
         return self.dropout(self.output_proj(out))

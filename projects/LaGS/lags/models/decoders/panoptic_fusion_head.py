@@ -18,7 +18,7 @@ from torch import Tensor
 
 from ...structures import PanopticClasses
 from ..task_modules.box_coder_3d import decode_boxes_3d
-from .panoptic_merge import merge_panoptic
+from .panoptic_merge import MERGE_MODES, merge_panoptic
 
 
 @MODELS.register_module()
@@ -28,9 +28,13 @@ class LaGSPanopticFusionHead(BaseModule):
     Args:
         thing_classes / stuff_classes / free_label: the decoder's classes (the detector fills them in
             from the decoder).
+        semantic_classes: dataset class of each semantic logit (the decoder's ``classes.semantic``);
+            ``None`` means ``stuff_classes`` (paper text); the released models use every class.
         score_thr: queries whose max class probability is below it are dropped (paper: 0.2).
         mask_thr / stuff_mask_thr: the dominant instance / stuff query's mask probability must exceed
             these for a voxel to take its label (paper: 0.5 / 0.5).
+        merge_mode: ``'override'`` (paper text: instances override stuff) or ``'joint'`` (released
+            code: one argmax over instance and semantic queries), see :mod:`.panoptic_merge`.
         chunk_voxels: voxels merged at a time; bounds memory at O(kept queries x chunk).
     """
 
@@ -43,10 +47,17 @@ class LaGSPanopticFusionHead(BaseModule):
         mask_thr: float = 0.5,
         stuff_mask_thr: float = 0.5,
         chunk_voxels: int = 65536,
+        semantic_classes: Sequence[int] | None = None,
+        merge_mode: str = 'override',
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
-        self.classes = PanopticClasses.of(thing_classes, stuff_classes, free_label)
+        self.classes = PanopticClasses.of(thing_classes, stuff_classes, free_label, semantic_classes)
+        if merge_mode not in MERGE_MODES:
+            raise ValueError(
+                f'LaGSPanopticFusionHead: merge_mode must be one of {MERGE_MODES}, got {merge_mode!r}'
+            )
+        self.merge_mode = merge_mode
         for name, value in (
             ('score_thr', score_thr),
             ('mask_thr', mask_thr),
@@ -110,10 +121,10 @@ class LaGSPanopticFusionHead(BaseModule):
         """
         last = decoded['layers'][-1]
         num_k = last['inst_cls_logits'].shape[-1]
-        if num_k != self.classes.num_thing or last['sem_cls_logits'].shape[-1] != self.classes.num_stuff:
+        if num_k != self.classes.num_thing or last['sem_cls_logits'].shape[-1] != self.classes.num_semantic:
             raise ValueError(
                 f'the decoder has {num_k} instance / {last["sem_cls_logits"].shape[-1]} semantic logits, the '
-                f'fusion head {self.classes.num_thing} thing / {self.classes.num_stuff} stuff classes'
+                f'fusion head {self.classes.num_thing} thing / {self.classes.num_semantic} semantic classes'
             )
         results = []
         for b in range(volume.shape[0]):
@@ -151,12 +162,13 @@ class LaGSPanopticFusionHead(BaseModule):
                     sem_probs[keep_s],
                     (sem_embed @ chunk).float().sigmoid(),
                     self.classes.thing,
-                    self.classes.stuff,
+                    self.classes.semantic,
                     self.classes.free,
                     score_thr=self.score_thr,
                     mask_thr=self.mask_thr,
                     stuff_mask_thr=self.stuff_mask_thr,
                     inst_ids=ids[keep_i],
+                    mode=self.merge_mode,
                 )
             pano_sem, pano_inst = pano_sem.view(volume.shape[2:]), pano_inst.view(volume.shape[2:])
             scores, labels = probs_b[keep_i].max(1)

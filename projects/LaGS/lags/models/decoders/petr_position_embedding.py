@@ -31,6 +31,10 @@ class LaGSPETRPositionEmbedding3D(BaseModule):
         position_range: (x_min, y_min, z_min, x_max, y_max, z_max) metres over which the lifted points
             are normalised to [0, 1]; points outside are clamped to the border before the MLP.
         eps: clamp margin of the normalised coordinates for the inverse sigmoid.
+        pixel_offset: feature-cell position in cells that is lifted (0.5: the cell centre; the released
+            LaGS model: 0.0, the cell's top-left corner).
+        clamp_normalised: clamp the normalised points to [eps, 1 - eps] before the inverse sigmoid (the
+            released model does not; its inverse sigmoid alone clamps numerator and denominator).
     """
 
     def __init__(
@@ -41,6 +45,8 @@ class LaGSPETRPositionEmbedding3D(BaseModule):
         depth_max: float = 45.0,
         position_range: Sequence[float] = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4),
         eps: float = 1e-5,
+        pixel_offset: float = 0.5,
+        clamp_normalised: bool = True,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
@@ -51,10 +57,15 @@ class LaGSPETRPositionEmbedding3D(BaseModule):
         self.embed_dims = embed_dims
         self.depth_num = depth_num
         self.eps = eps
+        self.pixel_offset = pixel_offset
+        self.position_range = tuple(float(v) for v in position_range)
+        self.clamp_normalised = clamp_normalised
         # Linear-increasing discretisation: bin i at start + (max - start) * i (i + 1) / (D (D + 1)).
         i = torch.arange(depth_num, dtype=torch.float32)
         depths = depth_start + (depth_max - depth_start) * i * (i + 1) / (depth_num * (depth_num + 1))
         self.register_buffer('depths', depths, persistent=False)
+        self.depth_start = depth_start
+        self.depth_span = depth_max - depth_start
         self.register_buffer(
             'range_min', torch.tensor(position_range[:3], dtype=torch.float32), persistent=False
         )
@@ -69,38 +80,55 @@ class LaGSPETRPositionEmbedding3D(BaseModule):
             nn.Conv2d(embed_dims * 4, embed_dims, kernel_size=1),
         )
 
-    def lift(self, feat_hw: tuple[int, int], lidar2img: Tensor, img_shape: tuple[int, int]) -> Tensor:
+    def lift(
+        self,
+        feat_hw: tuple[int, int],
+        lidar2img: Tensor,
+        img_shape: tuple[int, int],
+        img2lidar: Tensor | None = None,
+    ) -> Tensor:
         """Frustum points of every feature pixel, in metres of the ego/LiDAR frame.
 
         Args:
             feat_hw: (H, W) of the feature map.
             lidar2img: (B, N, 4, 4) maps homogeneous ego points to (u*d, v*d, d, 1) image pixels.
             img_shape: (H_img, W_img) padded image size in pixels that the feature map covers.
+            img2lidar: optional (B, N, 4, 4) inverse of ``lidar2img`` (computed when not given).
 
         Returns:
-            (B, N, H, W, D, 3) points.
+            (B, N, H, W, D, 3) points (float32, or float64 for float64 matrices).
         """
         h, w = feat_hw
         img_h, img_w = img_shape
-        dtype, device = torch.float32, lidar2img.device
-        # Pixel centres of the feature cells in image pixels.
-        v = (torch.arange(h, device=device, dtype=dtype) + 0.5) * (img_h / h)
-        u = (torch.arange(w, device=device, dtype=dtype) + 0.5) * (img_w / w)
-        d = self.depths.to(device)
+        # Geometry in at least fp32 even under autocast (a bf16 4x4 camera inverse is unusable).
+        dtype, device = torch.promote_types(lidar2img.dtype, torch.float32), lidar2img.device
+        # Lifted positions of the feature cells in image pixels.
+        v = (torch.arange(h, device=device, dtype=dtype) + self.pixel_offset) * (img_h / h)
+        u = (torch.arange(w, device=device, dtype=dtype) + self.pixel_offset) * (img_w / w)
+        i = torch.arange(self.depth_num, device=device, dtype=dtype)
+        d = self.depth_start + self.depth_span * i * (i + 1) / (self.depth_num * (self.depth_num + 1))
         vv, uu, dd = torch.meshgrid(v, u, d, indexing='ij')  # [H, W, D]
         pix = torch.stack([uu * dd, vv * dd, dd, torch.ones_like(dd)], dim=-1)  # [H, W, D, 4]
-        # Geometry in fp32 even under autocast (a bf16 inverse of a 4x4 camera matrix is unusable).
-        img2lidar = torch.linalg.inv(lidar2img.float())  # [B, N, 4, 4]
+        if img2lidar is None:
+            img2lidar = torch.linalg.inv(lidar2img.to(dtype))  # [B, N, 4, 4]
+        img2lidar = img2lidar.to(dtype)
         pts = torch.einsum('bnij,hwdj->bnhwdi', img2lidar, pix)
         return pts[..., :3]
 
-    def forward(self, feat_hw: tuple[int, int], lidar2img: Tensor, img_shape: tuple[int, int]) -> Tensor:
+    def forward(
+        self,
+        feat_hw: tuple[int, int],
+        lidar2img: Tensor,
+        img_shape: tuple[int, int],
+        img2lidar: Tensor | None = None,
+    ) -> Tensor:
         """Embeds the frustum of every feature pixel.
 
         Args:
             feat_hw: (H, W) of the feature map.
             lidar2img: (B, N, 4, 4) ego/LiDAR-to-image matrices of the augmented images.
             img_shape: (H_img, W_img) padded input image size.
+            img2lidar: optional (B, N, 4, 4) inverse of ``lidar2img``.
 
         Returns:
             (B, N, C, H, W) position embedding.
@@ -109,8 +137,13 @@ class LaGSPETRPositionEmbedding3D(BaseModule):
             raise ValueError(f'lidar2img must be (B, N, 4, 4), got {tuple(lidar2img.shape)}')
         bsz, ncam = lidar2img.shape[:2]
         h, w = feat_hw
-        pts = self.lift(feat_hw, lidar2img, img_shape)
-        pts01 = ((pts - self.range_min) / self.range_size).clamp(self.eps, 1.0 - self.eps)
+        pts = self.lift(feat_hw, lidar2img, img_shape, img2lidar)
+        # From the configured floats (a float32 buffer cast up would not be the float64 range).
+        range_min = pts.new_tensor(self.position_range[:3])
+        range_size = pts.new_tensor(self.position_range[3:]) - range_min
+        pts01 = (pts - range_min) / range_size
+        if self.clamp_normalised:
+            pts01 = pts01.clamp(self.eps, 1.0 - self.eps)
         coords = inverse_sigmoid(pts01, self.eps)  # [B, N, H, W, D, 3]
         coords = coords.reshape(bsz * ncam, h, w, self.depth_num * 3).permute(0, 3, 1, 2)
         weight_dtype = self.encoder[0].weight.dtype

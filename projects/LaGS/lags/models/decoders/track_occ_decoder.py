@@ -22,6 +22,7 @@ from torch import Tensor, nn
 from ...structures import GridSpec, PanopticClasses
 from ..task_modules.box_coder_3d import BOX_CODE_SIZE
 from ..utils import inject_shared
+from .dual_stream_tracking_head import RELEASED_TO_BOX_CODE, LaGSDualStreamTrackingHead
 from .positional_encoding import sine_encoding
 
 
@@ -48,6 +49,14 @@ class TrackOccDecoder(BaseModule):
             ``position_range`` defaults to the grid's range.
         criterion: config of the matching + losses (``LaGSPanopticCriterion``, the paper's weights in
             ``configs/_base_/models/lags_v99.py``); the class lists are filled in from this decoder.
+        semantic_classes: dataset class of each semantic-query logit (None: ``stuff_classes``; the
+            released models: every class, ``free`` included, e.g. nuScenes ``tuple(range(18))``).
+        released_head: None (this decoder's own design) or the extra config of the released LaGS
+            architecture, :class:`LaGSDualStreamTrackingHead` (e.g. ``dict(learned_query_feats=False)``
+            for stage 1, ``pc_range``, ``perspective_embedding``); its sizes come from this decoder's
+            arguments and the volume range from ``grid``. The interface stays the same: reference points
+            in and out are [0, 1] over the grid, boxes are this package's codes.
+        image_level: the image feature level the released head reads (V99: 0, R50: 2); unused otherwise.
     """
 
     def __init__(
@@ -72,6 +81,9 @@ class TrackOccDecoder(BaseModule):
         pos_num_feats: int = 128,
         mask_head_layers: int = 3,
         position_embedding: dict | None = None,
+        semantic_classes: Sequence[int] | None = None,
+        released_head: dict | None = None,
+        image_level: int = 0,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
@@ -87,7 +99,41 @@ class TrackOccDecoder(BaseModule):
         self.embed_dims = embed_dims
         self.with_gaussian_attn = with_gaussian_attn
         self.num_feature_levels = num_feature_levels
-        self.classes = PanopticClasses.of(thing_classes, stuff_classes, free_label)
+        self.classes = PanopticClasses.of(thing_classes, stuff_classes, free_label, semantic_classes)
+        self.released = released_head is not None
+        if not 0 <= image_level < num_feature_levels:
+            raise ValueError(
+                f'image_level {image_level} is not one of the {num_feature_levels} feature levels'
+            )
+        self.image_level = image_level
+        criterion_classes = dict(
+            thing_classes=self.classes.thing, stuff_classes=self.classes.stuff, free_label=self.classes.free
+        )
+        if semantic_classes is not None:
+            criterion_classes['semantic_classes'] = self.classes.semantic
+        self.criterion = MODELS.build(inject_shared(criterion, 'LaGSPanopticCriterion', **criterion_classes))
+        if self.released:
+            self.head = MODELS.build(
+                inject_shared(
+                    released_head,
+                    'LaGSDualStreamTrackingHead',
+                    num_instance_queries=num_instance_queries,
+                    num_semantic_queries=num_semantic_queries,
+                    num_instance_classes=self.classes.num_thing,
+                    num_semantic_classes=self.classes.num_semantic,
+                    num_layers=num_layers,
+                    embed_dims=embed_dims,
+                    num_heads=num_heads,
+                    ffn_dims=ffn_dims,
+                    deform_heads=deform_heads,
+                    deform_points=deform_points,
+                    dropout=dropout,
+                    in_channels=embed_dims,
+                    pos_num_feats=pos_num_feats,
+                    voxel_range=tuple(self.grid.range),
+                )
+            )
+            return
 
         # Learned queries: content + reference point (stored as logits, sigmoid -> [0, 1] grid coords).
         self.inst_content = nn.Embedding(num_instance_queries, embed_dims)
@@ -123,20 +169,10 @@ class TrackOccDecoder(BaseModule):
 
         # Heads, shared by all layers (Mask2Former style).
         self.inst_cls_head = nn.Linear(embed_dims, self.classes.num_thing)
-        self.sem_cls_head = nn.Linear(embed_dims, self.classes.num_stuff)
+        self.sem_cls_head = nn.Linear(embed_dims, self.classes.num_semantic)
         self.inst_mask_head = MLP(embed_dims, embed_dims, embed_dims, mask_head_layers)
         self.sem_mask_head = MLP(embed_dims, embed_dims, embed_dims, mask_head_layers)
         self.box_head = MLP(embed_dims, embed_dims, BOX_CODE_SIZE, 3)
-
-        self.criterion = MODELS.build(
-            inject_shared(
-                criterion,
-                'LaGSPanopticCriterion',
-                thing_classes=self.classes.thing,
-                stuff_classes=self.classes.stuff,
-                free_label=self.classes.free,
-            )
-        )
 
     @property
     def thing_classes(self) -> tuple[int, ...]:
@@ -149,12 +185,19 @@ class TrackOccDecoder(BaseModule):
         return self.classes.stuff
 
     @property
+    def semantic_classes(self) -> tuple[int, ...]:
+        """Dataset class of each semantic logit (``stuff_classes`` unless configured)."""
+        return self.classes.semantic
+
+    @property
     def free_label(self) -> int:
         """The free class (no logit: no mask fires)."""
         return self.classes.free
 
     def init_weights(self) -> None:
         super().init_weights()
+        if self.released:
+            return
         nn.init.uniform_(self.inst_ref.weight, -3.0, 3.0)  # sigmoid -> spread over the grid
         nn.init.uniform_(self.sem_ref.weight, -3.0, 3.0)
         prior = bias_init_with_prob(0.01)  # focal-loss prior: background probability 0.99 at the start
@@ -247,6 +290,17 @@ class TrackOccDecoder(BaseModule):
         bsz = volume.shape[0]
         if lidar2img.shape[0] != bsz:
             raise ValueError(f'lidar2img batch {lidar2img.shape[0]} differs from the volume batch {bsz}')
+        if self.released:
+            return self._forward_released(
+                volume,
+                img_feats,
+                lidar2img,
+                img_shape,
+                gauss_feats,
+                gauss_means,
+                track_queries,
+                track_ref_points,
+            )
         img_tokens, img_pos = self._image_tokens(img_feats, lidar2img, img_shape)
 
         gauss_pos = None
@@ -291,6 +345,85 @@ class TrackOccDecoder(BaseModule):
             layers.append(pred)
             inst_ref = pred['inst_centre01'].detach()
         return dict(layers=layers, inst_queries=inst, inst_ref_points=inst_ref, num_track_queries=num_track)
+
+    def _grid01_to_pc01(self, points01: Tensor) -> Tensor:
+        pc = self.head.pc_range
+        lo, hi = points01.new_tensor(pc[:3]), points01.new_tensor(pc[3:])
+        return (self.grid.denormalise(points01) - lo) / (hi - lo)
+
+    def _pc01_to_grid01(self, points01: Tensor) -> Tensor:
+        pc = self.head.pc_range
+        lo, hi = points01.new_tensor(pc[:3]), points01.new_tensor(pc[3:])
+        return self.grid.normalise(lo + points01 * (hi - lo))
+
+    def _forward_released(
+        self,
+        volume: Tensor,
+        img_feats: Sequence[Tensor],
+        lidar2img: Tensor,
+        img_shape: tuple[int, int],
+        gauss_feats: Tensor | None,
+        gauss_means: Tensor | None,
+        track_queries: Tensor | None,
+        track_ref_points: Tensor | None,
+    ) -> dict:
+        """The forward with the released head; same inputs and outputs as :meth:`forward`."""
+        head: LaGSDualStreamTrackingHead = self.head
+        if len(img_feats) != self.num_feature_levels:
+            raise ValueError(
+                f'TrackOccDecoder was built for {self.num_feature_levels} image feature levels, '
+                f'got {len(img_feats)}'
+            )
+        if gauss_feats is None or gauss_means is None:
+            raise ValueError(
+                'the released head cross-attends to the coarse Gaussians: pass gauss_feats/means'
+            )
+        bsz = volume.shape[0]
+        feats, pos, ref = (t[None].expand(bsz, -1, -1) for t in head.initial_instance_queries())
+        num_track = 0
+        if track_queries is not None:
+            if track_ref_points is None or track_ref_points.shape != (*track_queries.shape[:2], 3):
+                raise ValueError(
+                    f'track_ref_points must be (B, Q_t, 3) for track_queries {tuple(track_queries.shape)}, '
+                    f'got {None if track_ref_points is None else tuple(track_ref_points.shape)}'
+                )
+            num_track = track_queries.shape[1]
+            track_ref = self._grid01_to_pc01(track_ref_points.to(ref.dtype))
+            track_pos = head.inst_pos_mlp(head.sine_pos(track_ref).to(pos.dtype))
+            feats = torch.cat([track_queries.to(feats.dtype), feats], 1)
+            pos = torch.cat([track_pos, pos], 1)
+            ref = torch.cat([track_ref, ref], 1)
+        geometry_dtype = torch.promote_types(lidar2img.dtype, torch.float32)
+        out = head(
+            img_feats=img_feats[self.image_level],
+            volume=volume,
+            img2lidar=torch.linalg.inv(lidar2img.to(geometry_dtype)),
+            img_shape=img_shape,
+            keypoint_feats=gauss_feats,
+            keypoint_coords01=self.grid.normalise(gauss_means.to(geometry_dtype)).to(gauss_feats.dtype),
+            inst_feats=feats,
+            inst_pos=pos,
+            inst_ref01=ref,
+        )
+        boxes = out['box_code'][..., list(RELEASED_TO_BOX_CODE)]
+        centre01 = self.grid.normalise(boxes[..., :3])
+        layers = [
+            dict(
+                inst_cls_logits=out['inst_cls_logits'][:, i],
+                inst_mask_embed=out['inst_mask_embed'][:, i],
+                inst_boxes=boxes[:, i],
+                inst_centre01=centre01[:, i],
+                sem_cls_logits=out['sem_cls_logits'][:, i],
+                sem_mask_embed=out['sem_mask_embed'][:, i],
+            )
+            for i in range(self.num_layers)
+        ]
+        return dict(
+            layers=layers,
+            inst_queries=out['inst_queries'],
+            inst_ref_points=self._pc01_to_grid01(out['inst_ref_points']).detach(),
+            num_track_queries=num_track,
+        )
 
     # ------------------------------------------------------------------ training
     def loss(

@@ -6,18 +6,24 @@ Per decoder layer (deep supervision) and sample:
   class 2, box L1 0.25, mask BCE 1, dice 1); matched queries get class, box, mask BCE and dice
   losses (paper: 2, 0.25, 100 with positive weight 8, 5), unmatched ones the focal "no object"
   target;
-* semantic (stuff) queries are matched on mask BCE + dice costs only, one GT mask per stuff class
-  present in the visible region; losses: class, mask BCE, dice (paper: 2, 5, 5).
+* semantic queries are matched on the configured costs (paper text: mask BCE + dice; released
+  code: focal class 2 + mask BCE 5 + dice 5), one GT mask per *semantic class* present in the
+  visible region; losses: class, mask BCE, dice (paper: 2, 5, 5). The semantic classes are the stuff
+  classes by default (paper text); the released models classify their semantic queries over every
+  class, so there the thing classes (as one region per class, all its instances together) and
+  ``free`` get semantic targets too (``semantic_classes``).
 
 The loss and cost weights are configuration (``model.decoder.criterion`` in
 ``configs/_base_/models/lags_v99.py``), as in mmdet's Mask2Former configs.
 
 Visible region: ``mask_camera`` and not ``ignore_label``; masks are neither matched nor supervised
-outside it. Free voxels are negatives of every mask (free = "no mask", see ``panoptic_merge``).
+outside it. Unless ``free`` is a semantic class, free voxels are negatives of every mask (free =
+"no mask", see ``panoptic_merge``).
 
 Where masks are evaluated (memory): the matching cost needs every query against every GT, so it is
 computed on ``num_match_points`` visible voxels drawn uniformly at random per sample and layer
-(Mask2Former's 12544): O(Q * P) instead of O(Q * 640k). The losses of the *matched* queries are
+(Mask2Former's 12544): O(Q * P) instead of O(Q * 640k); ``None`` costs every visible voxel, as the
+released code does. The losses of the *matched* queries are
 computed exactly on all visible voxels: only M <= a few hundred queries, so O(M * N_visible) stays
 bounded, and no sampling noise enters the gradient of small objects, which uniform point samples
 would often miss (a car covers ~0.05% of the grid).
@@ -72,17 +78,21 @@ class LaGSPanopticCriterion(BaseModule):
 
     Args:
         thing_classes: dataset class of each instance-query logit (nuScenes: 1..10).
-        stuff_classes: dataset class of each semantic-query logit (nuScenes: 0, 11..16).
-        free_label: the free class (17), never a mask target.
+        stuff_classes: the stuff classes (nuScenes: 0, 11..16).
+        free_label: the free class (17); a mask target only where it is a semantic class.
         inst_cls_loss / inst_box_loss / inst_mask_loss / inst_dice_loss: mmdet loss configs of the
             matched instance queries (mask losses: sigmoid BCE with ``class_weight`` = positive weight,
             and dice).
         sem_cls_loss / sem_mask_loss / sem_dice_loss: the same for the semantic queries.
         inst_assigner / sem_assigner: ``LaGSHungarianAssigner3D`` configs with their match costs.
         ignore_label: voxels of this GT class are outside the supervised region.
-        num_match_points: visible voxels sampled per sample for the matching costs (Mask2Former: 12544).
+        num_match_points: visible voxels sampled per sample for the matching costs (Mask2Former: 12544);
+            ``None``: all visible voxels (released code).
         box_code_weights: per-value weights of the box L1 loss over the 10 box codes (PETR's: velocity
             0.2).
+        semantic_classes: dataset class of each semantic-query logit; ``None`` means
+            ``stuff_classes`` (paper text). Released: every class, ``free`` included (nuScenes
+            ``range(18)``, Waymo ``range(16)``).
     """
 
     def __init__(
@@ -100,18 +110,22 @@ class LaGSPanopticCriterion(BaseModule):
         inst_assigner: dict,
         sem_assigner: dict,
         ignore_label: int = 255,
-        num_match_points: int = 12544,
+        num_match_points: int | None = 12544,
         box_code_weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2),
+        semantic_classes: Sequence[int] | None = None,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
-        self.classes = PanopticClasses.of(thing_classes, stuff_classes, free_label)
+        self.classes = PanopticClasses.of(thing_classes, stuff_classes, free_label, semantic_classes)
         if len(box_code_weights) != BOX_CODE_SIZE:
             raise ValueError(f'box_code_weights needs {BOX_CODE_SIZE} values, got {len(box_code_weights)}')
-        if num_match_points <= 0:
-            raise ValueError(f'num_match_points must be positive, got {num_match_points}')
+        if num_match_points is not None and num_match_points <= 0:
+            raise ValueError(
+                f'num_match_points must be positive or None (all voxels), got {num_match_points}'
+            )
         self.thing_classes = self.classes.thing
         self.stuff_classes = self.classes.stuff
+        self.semantic_classes = self.classes.semantic
         self.free_label = self.classes.free
         self.ignore_label = ignore_label
         self.num_match_points = num_match_points
@@ -145,7 +159,8 @@ class LaGSPanopticCriterion(BaseModule):
         Returns:
             dict: ``vis_idx`` (N,) flat visible voxel indices; ``inst`` / ``sem`` InstanceData with
             ``labels`` (logit index), ``masks`` (M, N) bool over the visible voxels, and for ``inst``
-            ``bboxes`` (M, 10) codes and ``bboxes_valid`` (M,) bool.
+            ``bboxes`` (M, 10) codes and ``bboxes_valid`` (M,) bool. ``sem`` holds one mask per
+            semantic class with visible voxels, in logit order.
         """
         missing = [k for k in GT_FIELDS if k not in sample]
         if missing or 'gt_instances_3d' not in sample:
@@ -206,11 +221,11 @@ class LaGSPanopticCriterion(BaseModule):
             instance_ids=all_ids,
         )
 
-        stuff = torch.as_tensor(self.stuff_classes, device=device)
-        stuff_masks = sem_vis[None, :] == stuff[:, None]  # [K_s, N]
-        present = stuff_masks.any(1)
+        semantic = torch.as_tensor(self.semantic_classes, device=device)
+        class_masks = sem_vis[None, :] == semantic[:, None]  # [K_s, N]
+        present = class_masks.any(1)
         sem_targets = InstanceData(
-            labels=torch.arange(len(stuff), device=device)[present], masks=stuff_masks[present]
+            labels=torch.arange(len(semantic), device=device)[present], masks=class_masks[present]
         )
         return dict(vis_idx=vis_idx, inst=inst_targets, sem=sem_targets)
 
@@ -222,7 +237,10 @@ class LaGSPanopticCriterion(BaseModule):
         num_vis = vis_feats.shape[1]
         with torch.no_grad():
             if num_vis > 0:
-                sel = torch.randperm(num_vis, device=vis_feats.device)[: self.num_match_points]
+                if self.num_match_points is None:
+                    sel = torch.arange(num_vis, device=vis_feats.device)
+                else:
+                    sel = torch.randperm(num_vis, device=vis_feats.device)[: self.num_match_points]
                 pred.masks = (mask_embed.detach() @ vis_feats[:, sel].detach()).float()
                 gt = InstanceData(**dict(gt.items()))
                 gt.masks = gt.masks[:, sel]
@@ -293,7 +311,13 @@ class LaGSPanopticCriterion(BaseModule):
             layer['inst_boxes'],
         )
         sem_logits, sem_embed = layer['sem_cls_logits'], layer['sem_mask_embed']
-        num_things, num_stuff = inst_logits.shape[-1], sem_logits.shape[-1]
+        num_things, num_semantic = inst_logits.shape[-1], sem_logits.shape[-1]
+        if num_things != self.classes.num_thing or num_semantic != self.classes.num_semantic:
+            raise ValueError(
+                f'the decoder has {num_things} instance / {num_semantic} semantic logits, the criterion '
+                f'{self.classes.num_thing} thing classes / {self.classes.num_semantic} semantic classes '
+                f'{self.semantic_classes}'
+            )
         inst_labels, sem_labels, assigned_ids = [], [], []
         n_inst = inst_logits.new_zeros(())
         n_sem = inst_logits.new_zeros(())
@@ -343,7 +367,7 @@ class LaGSPanopticCriterion(BaseModule):
             )
             pos = (inds > 0).nonzero().squeeze(1)
             gt_of_pos = inds[pos] - 1
-            labels = torch.full_like(inds, num_stuff)
+            labels = torch.full_like(inds, num_semantic)
             labels[pos] = gt_s.labels[gt_of_pos]
             sem_labels.append(labels)
             n_sem = n_sem + len(pos)
