@@ -47,6 +47,8 @@ class EncoderOutput:
         coarse_feats: (B, G_c, C) refined features of the stream the decoder cross-attends to, and
         coarse_means: (B, G_c, 3) its decoded Gaussian centres (metres); both None when the encoder
             has no such stream (single stream, dense encoders).
+        voxel_logits: (B, K, X, Y, Z) dense semantic logits of V from the merge's
+            ``predict_semantics`` (the released ``voxel_predictor``); None when the merge has none.
     """
 
     voxel_feats: Tensor
@@ -57,3 +59,4 @@ class EncoderOutput:
     coords: list[Tensor] | None = None
     coarse_feats: Tensor | None = None
     coarse_means: Tensor | None = None
+    voxel_logits: Tensor | None = None

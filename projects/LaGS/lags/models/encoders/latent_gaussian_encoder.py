@@ -10,14 +10,18 @@ from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor, nn
 
+from ...ops.serialize import serialize
 from ...structures import GridSpec
 from ..utils import inject_shared
 from .encoder_output import EncoderOutput, Gaussians
 
-#: Keys every stream config must give.
+#: Keys every stream config must give (``layer`` only without a ``transformer``).
 STREAM_KEYS = ('level', 'in_channels', 'num_points', 'scale_range', 'layer')
 #: Keys a stream config may give besides those.
-OPTIONAL_STREAM_KEYS = ('sampler', 'head')
+OPTIONAL_STREAM_KEYS = ('sampler', 'head', 'query_proj')
+#: What the decoder's keypoint features / positions are (``keypoint_feats`` / ``keypoint_coords``).
+KEYPOINT_FEATS = ('query', 'features')
+KEYPOINT_COORDS = ('means', 'sampled')
 #: Per-Gaussian outputs of every stream's GaussianDecodingHead, concatenated over the streams.
 GAUSSIAN_KEYS = ('means', 'scales', 'rotations', 'opacities', 'features', 'semantic_logits')
 
@@ -62,6 +66,32 @@ class LatentGaussianEncoder(BaseModule):
         loss_semantic (dict | None): :class:`GaussianSemanticLoss` config; None: no auxiliary loss.
         coarse_stream (str | None): name of the stream whose refined features the decoder
             cross-attends to; default: the last stream when there are several, none with one stream.
+        transformer (dict | None): a two-stream transformer config (e.g.
+            :class:`LaGSHierarchicalGaussianTransformer`, the released encoder's ``voxel_transformer``)
+            that replaces the per-stream ``layer`` s and the SMSA loop; ``embed_dims`` and
+            ``num_layers`` are shared, its stream names must be this encoder's. The streams then need
+            no ``layer`` key. None (default): the per-stream layers.
+        decode_layer (int): index of the layer whose queries give the Gaussians' geometry and logits;
+            the features e_i always come from the last layer (released: -2, the penultimate; default
+            -1, everything from the last layer).
+        splat_semantics (bool): splat ``[e_i, softmax(logits_i)]`` (default) or only e_i (released);
+            without it ``semantic_probs`` is None and ``loss_semantic`` is not allowed.
+        keypoint_feats (str): the coarse stream's features for the decoder: ``'query'`` (refined
+            queries, default) or ``'features'`` (the decoded e_i, released).
+        keypoint_coords (str): the coarse stream's positions for the decoder (``coarse_means``):
+            ``'means'`` (decoded centres, default) or ``'sampled'`` (the sampled voxel centres the
+            queries started from, released); metres either way.
+        serialize_queries (dict | None): order every stream's sampled queries along a space-filling
+            curve before the layers: ``dict(depth=8, order='hilbert')`` (released; the cell of a
+            point is ``floor(coords01 * 2**depth)``); None (default): sampling order.
+        loss_voxel (dict | None): dense voxel loss on the merge's ``predict_semantics`` logits
+            (``forward(logits (B, K, X, Y, Z), labels (B, X, Y, Z), mask (B, X, Y, Z)) -> scalar``);
+            needs a merge with ``predict_semantics``. None (default): none.
+
+    Official module paths (released checkpoints) of each family, relative to this encoder:
+    ``gaussian_pyramid_projs.{s}`` -> ``query_projs.{i}`` (stream i = s, with ``query_proj``
+    configs), ``voxel_transformer`` -> ``transformer``, ``{cls,reg,emb}_decoder_gauss.{s}`` ->
+    ``heads.{i}``, ``voxel_aggregate`` / ``voxel_fuse`` / ``voxel_predictor`` -> ``merge``.
     """
 
     def __init__(
@@ -80,6 +110,13 @@ class LatentGaussianEncoder(BaseModule):
         merge: dict | None = None,
         loss_semantic: dict | None = None,
         coarse_stream: str | None = None,
+        transformer: dict | None = None,
+        decode_layer: int = -1,
+        splat_semantics: bool = True,
+        keypoint_feats: str = 'query',
+        keypoint_coords: str = 'means',
+        serialize_queries: dict | None = None,
+        loss_voxel: dict | None = None,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
@@ -94,9 +131,21 @@ class LatentGaussianEncoder(BaseModule):
             raise ValueError(f'num_layers must be >= 1, got {num_layers}')
         if free_class is not None and not 0 <= free_class < num_classes:
             raise ValueError(f'free_class={free_class} is not a class in [0, {num_classes})')
+        if not -num_layers <= decode_layer < num_layers:
+            raise ValueError(f'decode_layer={decode_layer} is not a layer index of {num_layers} layers')
+        if keypoint_feats not in KEYPOINT_FEATS or keypoint_coords not in KEYPOINT_COORDS:
+            raise ValueError(
+                f'keypoint_feats must be one of {KEYPOINT_FEATS} and keypoint_coords one of '
+                f'{KEYPOINT_COORDS}, got {keypoint_feats!r}, {keypoint_coords!r}'
+            )
+        if loss_semantic is not None and not splat_semantics:
+            raise ValueError('loss_semantic needs the splatted semantics (splat_semantics=True)')
+        required = set(STREAM_KEYS) - ({'layer'} if transformer is not None else set())
         for name, st in streams.items():
-            missing = set(STREAM_KEYS) - set(st)
+            missing = required - set(st)
             unknown = set(st) - set(STREAM_KEYS) - set(OPTIONAL_STREAM_KEYS)
+            if transformer is not None and 'layer' in st:
+                unknown.add('layer (a transformer replaces the stream layers)')
             if missing or unknown:
                 raise ValueError(
                     f'streams.{name}: missing {sorted(missing)}, unknown {sorted(unknown)} '
@@ -111,6 +160,11 @@ class LatentGaussianEncoder(BaseModule):
         self.num_classes = num_classes
         self.free_class = free_class
         self.embed_dims = embed_dims
+        self.decode_layer = decode_layer
+        self.splat_semantics = splat_semantics
+        self.keypoint_feats = keypoint_feats
+        self.keypoint_coords = keypoint_coords
+        self.serialize_queries = None if serialize_queries is None else dict(serialize_queries)
         if coarse_stream is None and num_streams > 1:
             coarse_stream = self.stream_names[-1]
         if coarse_stream is not None and coarse_stream not in self.stream_names:
@@ -127,18 +181,55 @@ class LatentGaussianEncoder(BaseModule):
             )
             for st in stream_cfgs
         )
-        self.input_projs = nn.ModuleList(nn.Linear(st['in_channels'], embed_dims) for st in stream_cfgs)
-        self.pos_embed = MODELS.build(
-            inject_shared(pos_embed, 'LaGSFourierPositionalEncoding', embed_dims=embed_dims, grid=grid)
-        )
-        # Stream layers are swappable types: only the fine layer serialises points over the grid.
-        layer_shared = {'embed_dims': embed_dims, 'num_levels': len(self.img_levels), '?grid': grid}
-        self.layers = nn.ModuleList(
-            nn.ModuleList(MODELS.build(inject_shared(st['layer'], **layer_shared)) for st in stream_cfgs)
-            for _ in range(num_layers)
-        )
+        # ``query_proj`` configs (the released MLP) go to ``query_projs``; the default Linear keeps
+        # its historical name ``input_projs`` (existing checkpoints).
+        if any('query_proj' in st for st in stream_cfgs):
+            self.query_projs = nn.ModuleList(
+                MODELS.build(
+                    inject_shared(
+                        st.get('query_proj'),
+                        'GaussianQueryProjection',
+                        in_channels=st['in_channels'],
+                        embed_dims=embed_dims,
+                    )
+                )
+                for st in stream_cfgs
+            )
+        else:
+            self.input_projs = nn.ModuleList(nn.Linear(st['in_channels'], embed_dims) for st in stream_cfgs)
+        self.transformer = None
         self.smsa = None
-        if num_streams > 1 and use_smsa:
+        if transformer is not None:
+            self.transformer = MODELS.build(
+                inject_shared(
+                    transformer,
+                    'LaGSHierarchicalGaussianTransformer',
+                    embed_dims=embed_dims,
+                    num_layers=num_layers,
+                    point_range=tuple(self.grid.range),
+                )
+            )
+            num_img = len(getattr(self.transformer, 'img_projs', self.img_levels))
+            if num_img != len(self.img_levels):
+                raise ValueError(
+                    f'the transformer takes {num_img} image levels, img_levels gives {len(self.img_levels)}'
+                )
+            names = tuple(getattr(self.transformer, 'stream_names', ()))
+            if sorted(names) != sorted(self.stream_names):
+                raise ValueError(
+                    f'transformer streams {names} are not the encoder streams {self.stream_names}'
+                )
+        else:
+            self.pos_embed = MODELS.build(
+                inject_shared(pos_embed, 'LaGSFourierPositionalEncoding', embed_dims=embed_dims, grid=grid)
+            )
+            # Stream layers are swappable types: only the fine layer serialises points over the grid.
+            layer_shared = {'embed_dims': embed_dims, 'num_levels': len(self.img_levels), '?grid': grid}
+            self.layers = nn.ModuleList(
+                nn.ModuleList(MODELS.build(inject_shared(st['layer'], **layer_shared)) for st in stream_cfgs)
+                for _ in range(num_layers)
+            )
+        if transformer is None and num_streams > 1 and use_smsa:
             self.smsa = nn.ModuleList(
                 MODELS.build(
                     inject_shared(
@@ -170,6 +261,13 @@ class LatentGaussianEncoder(BaseModule):
                     loss_semantic, 'GaussianSemanticLoss', num_classes=num_classes, free_class=free_class
                 )
             )
+        self.loss_voxel = None
+        if loss_voxel is not None:
+            if not callable(getattr(self.merge, 'predict_semantics', None)):
+                raise ValueError(
+                    f'loss_voxel needs a merge with predict_semantics, got {type(self.merge).__name__}'
+                )
+            self.loss_voxel = MODELS.build(dict(loss_voxel))
 
     @property
     def provides_coarse_gaussians(self) -> bool:
@@ -183,6 +281,7 @@ class LatentGaussianEncoder(BaseModule):
         lidar2img: Tensor,
         img_shape: Sequence[int],
         generator: torch.Generator | None = None,
+        img_padding: Sequence[int] = (0, 0, 0, 0),
     ) -> EncoderOutput:
         """Encode.
 
@@ -194,6 +293,8 @@ class LatentGaussianEncoder(BaseModule):
                 (u d, v d, d, 1) (the data's ``grid2img``).
             img_shape (Sequence[int]): (H_img, W_img) pixels.
             generator (torch.Generator | None): randomness of the voxel sampling.
+            img_padding (Sequence[int]): (left, right, top, bottom) padding pixels of the images
+                (only the ``transformer`` uses it, for its image position encoding).
 
         Returns:
             EncoderOutput: V, occupancy (eq. (1)), splatted semantic probabilities, the concatenated
@@ -207,36 +308,56 @@ class LatentGaussianEncoder(BaseModule):
         if len(img_feats) <= max(self.img_levels):
             raise ValueError(f'img_feats has {len(img_feats)} levels, img_levels asks for {self.img_levels}')
         imgs = [img_feats[i] for i in self.img_levels]
-        queries, coords, poses = [], [], []
+        projs = self.query_projs if hasattr(self, 'query_projs') else self.input_projs
+        queries, coords = [], []
         for s, level in enumerate(self.stream_levels):
             sample = self.samplers[s](pyramid[level], generator=generator)
-            queries.append(self.input_projs[s](sample['feats']))
+            queries.append(projs[s](sample['feats']))
             coords.append(sample['coords'].to(queries[-1].dtype))
-            poses.append(self.pos_embed(coords[-1]))
-        for lvl, stream_layers in enumerate(self.layers):
-            queries = [
-                layer(q, p, c, imgs, lidar2img, img_shape)
-                for layer, q, p, c in zip(stream_layers, queries, poses, coords)
-            ]
-            if self.smsa is not None:
-                queries = self.smsa[lvl](queries, poses, coords)
-        per_stream = [head(q, c) for head, q, c in zip(self.heads, queries, coords)]
+        if self.serialize_queries is not None:
+            queries, coords = map(list, zip(*(self._serialize(q, c) for q, c in zip(queries, coords))))
+        if self.transformer is not None:
+            per_layer = self._run_transformer(queries, coords, imgs, lidar2img, img_shape, img_padding)
+        else:
+            per_layer = self._run_layers(queries, coords, imgs, lidar2img, img_shape)
+        queries = [q[-1] for q in per_layer]
+        per_stream = [
+            head(
+                q[self.decode_layer],
+                c,
+                feature_query=None if self.decode_layer in (-1, len(q) - 1) else q[-1],
+            )
+            for head, q, c in zip(self.heads, per_layer, coords)
+        ]
         gaussians = Gaussians(
             **{key: torch.cat([g[key] for g in per_stream], 1) for key in GAUSSIAN_KEYS},
             stream_sizes=[q.shape[1] for q in queries],
             stream_names=list(self.stream_names),
         )
-        probs = gaussians.semantic_logits.softmax(-1)
+        splat_in = gaussians.features
+        if self.splat_semantics:
+            probs = gaussians.semantic_logits.softmax(-1)
+            splat_in = torch.cat([gaussians.features, probs.to(gaussians.features.dtype)], -1)
         occ, feat = self.splatter(
-            gaussians.means,
-            gaussians.scales,
-            gaussians.rotations,
-            gaussians.opacities,
-            torch.cat([gaussians.features, probs.to(gaussians.features.dtype)], -1),
+            gaussians.means, gaussians.scales, gaussians.rotations, gaussians.opacities, splat_in
         )
-        splat_feats, semantic_probs = feat.split([self.embed_dims, probs.shape[-1]], dim=1)
+        semantic_probs = None
+        splat_feats = feat
+        if self.splat_semantics:
+            splat_feats, semantic_probs = feat.split(
+                [self.embed_dims, feat.shape[1] - self.embed_dims], dim=1
+            )
         voxel_feats = self.merge(splat_feats.to(pyramid[0].dtype), pyramid)
+        predict = getattr(self.merge, 'predict_semantics', None)
+        voxel_logits = predict(voxel_feats) if callable(predict) else None
         coarse = None if self.coarse_stream is None else self.stream_names.index(self.coarse_stream)
+        coarse_feats = coarse_means = None
+        if coarse is not None:
+            use_features = self.keypoint_feats == 'features'
+            coarse_feats = per_stream[coarse]['features'] if use_features else queries[coarse]
+            coarse_means = (
+                coords[coarse] if self.keypoint_coords == 'sampled' else per_stream[coarse]['means']
+            )
         return EncoderOutput(
             voxel_feats=voxel_feats,
             occupancy=occ,
@@ -244,9 +365,54 @@ class LatentGaussianEncoder(BaseModule):
             gaussians=gaussians,
             queries=queries,
             coords=coords,
-            coarse_feats=None if coarse is None else queries[coarse],
-            coarse_means=None if coarse is None else per_stream[coarse]['means'],
+            coarse_feats=coarse_feats,
+            coarse_means=coarse_means,
+            voxel_logits=voxel_logits,
         )
+
+    def _serialize(self, query: Tensor, coords: Tensor) -> tuple[Tensor, Tensor]:
+        """Sorts one stream's (B, P, C) queries and (B, P, 3) metric coordinates along the curve of
+        ``serialize_queries`` (cells ``floor(coords01 * 2**depth)``; ties keep the sampling order)."""
+        depth = int(self.serialize_queries.get('depth', 8))
+        order = self.serialize_queries.get('order', 'hilbert')
+        cells = (self.grid.normalise(coords) * (1 << depth)).long().clamp(0, (1 << depth) - 1)
+        codes = serialize(cells.reshape(-1, 3), depth, order).view(cells.shape[:-1])
+        perm = torch.argsort(codes, dim=1, stable=True)
+        query = query.gather(1, perm[..., None].expand(-1, -1, query.shape[-1]))
+        return query, coords.gather(1, perm[..., None].expand(-1, -1, 3))
+
+    def _run_layers(
+        self, queries: list[Tensor], coords: list[Tensor], imgs, lidar2img: Tensor, img_shape
+    ) -> list[list[Tensor]]:
+        """The per-stream layers (+ SMSA); per stream the list of every layer's (B, P, C) output."""
+        poses = [self.pos_embed(c) for c in coords]
+        per_layer: list[list[Tensor]] = [[] for _ in queries]
+        for lvl, stream_layers in enumerate(self.layers):
+            queries = [
+                layer(q, p, c, imgs, lidar2img, img_shape)
+                for layer, q, p, c in zip(stream_layers, queries, poses, coords)
+            ]
+            if self.smsa is not None:
+                queries = self.smsa[lvl](queries, poses, coords)
+            for s, q in enumerate(queries):
+                per_layer[s].append(q)
+        return per_layer
+
+    def _run_transformer(
+        self, queries: list[Tensor], coords: list[Tensor], imgs, lidar2img: Tensor, img_shape, img_padding
+    ) -> list[list[Tensor]]:
+        """The two-stream ``transformer`` on [0, 1]-normalised coordinates."""
+        names = self.stream_names
+        out = self.transformer(
+            img_feats=imgs,
+            queries=dict(zip(names, queries)),
+            coords01={n: self.grid.normalise(c) for n, c in zip(names, coords)},
+            ego2img=lidar2img,
+            img2ego=torch.linalg.inv(lidar2img.double()).to(lidar2img.dtype),
+            img_hw=tuple(int(v) for v in img_shape[:2]),
+            img_padding=img_padding,
+        )
+        return [list(out[n].unbind(1)) for n in names]
 
     def loss(
         self, encoder_out: EncoderOutput, voxel_semantics: Tensor, mask_camera: Tensor
@@ -259,15 +425,19 @@ class LatentGaussianEncoder(BaseModule):
             mask_camera (Tensor): (B, X, Y, Z) bool visible mask.
 
         Returns:
-            dict[str, Tensor]: ``loss_gaussian_sem`` (scalar), weighted.
+            dict[str, Tensor]: ``loss_gaussian_sem`` and, with ``loss_voxel``, ``loss_voxel``
+            (scalars, weighted).
         """
-        if self.loss_semantic is None:
-            return {}
-        return dict(
-            loss_gaussian_sem=self.loss_semantic(
+        losses = {}
+        if self.loss_semantic is not None:
+            losses['loss_gaussian_sem'] = self.loss_semantic(
                 encoder_out.semantic_probs, encoder_out.occupancy, voxel_semantics, mask_camera
             )
-        )
+        if self.loss_voxel is not None:
+            if encoder_out.voxel_logits is None:
+                raise ValueError('loss_voxel: the encoder output has no voxel_logits')
+            losses['loss_voxel'] = self.loss_voxel(encoder_out.voxel_logits, voxel_semantics, mask_camera)
+        return losses
 
 
 @MODELS.register_module()

@@ -1,0 +1,64 @@
+"""Sliding-window self-attention over an ordered token sequence with a post-norm residual (the
+released encoder's fine-stream self-attention)."""
+
+from __future__ import annotations
+
+from mmdet3d.registry import MODELS
+from mmengine.model import BaseModule
+from torch import Tensor, nn
+
+from ...ops.sliding_window_attention import sliding_window_attention
+
+
+@MODELS.register_module()
+class LaGSSlidingWindowSelfAttention(BaseModule):
+    """Token i attends to the tokens j with ``|i - j| <= window // 2`` of the given order.
+
+    ``q, k = proj(x + pos)``, ``v = proj(x)``, scaled dot product per head, ``out_proj``, then
+    ``norm(x + dropout(.))``. The order of the sequence is the caller's (the released model feeds
+    the sampled fine queries in their serialized order).
+
+    Args:
+        embed_dims (int): C.
+        num_heads (int): attention heads.
+        window (int): band width (released: 1024).
+        dropout (float): dropout of the residual branch (off in eval).
+    """
+
+    def __init__(
+        self,
+        embed_dims: int = 256,
+        num_heads: int = 8,
+        window: int = 1024,
+        dropout: float = 0.1,
+        init_cfg=None,
+    ) -> None:
+        super().__init__(init_cfg=init_cfg)
+        if embed_dims % num_heads:
+            raise ValueError(
+                f'LaGSSlidingWindowSelfAttention: embed_dims {embed_dims} % num_heads {num_heads} != 0'
+            )
+        self.num_heads = num_heads
+        self.window = window
+        self.q_proj = nn.Linear(embed_dims, embed_dims)
+        self.k_proj = nn.Linear(embed_dims, embed_dims)
+        self.v_proj = nn.Linear(embed_dims, embed_dims)
+        self.out_proj = nn.Linear(embed_dims, embed_dims)
+        self.drop = nn.Dropout(dropout)
+        self.norm = nn.LayerNorm(embed_dims)
+
+    def _heads(self, x: Tensor) -> Tensor:
+        bsz, length, dims = x.shape
+        return x.view(bsz, length, self.num_heads, dims // self.num_heads).transpose(1, 2)
+
+    def forward(self, query: Tensor, query_pos: Tensor | None = None) -> Tensor:
+        """query (B, L, C), query_pos (B, L, C) | None -> (B, L, C)."""
+        with_pos = query if query_pos is None else query + query_pos
+        out = sliding_window_attention(
+            self._heads(self.q_proj(with_pos)),
+            self._heads(self.k_proj(with_pos)),
+            self._heads(self.v_proj(query)),
+            self.window,
+        )
+        out = out.transpose(1, 2).reshape(query.shape)
+        return self.norm(query + self.drop(self.out_proj(out)))
