@@ -19,10 +19,14 @@ from .occ3d_classes import (
     OCC3D_NUSCENES_THING_CLASSES,
     class_metainfo,
 )
+from .transforms.image_aug import AUG_SEED_KEY
 from .transforms.loading_images import NUSCENES_CAMERA_NAMES
 
 #: Per-sample keys the tracking pipeline needs (docs/data.md); infos without them are rejected.
 TRACKING_KEYS: tuple[str, ...] = ('token', 'scene_token', 'frame_idx', 'ego2global', 'occ_path')
+
+#: Seeds of ``clip_shared_aug`` are drawn in [0, CLIP_SEED_HIGH).
+CLIP_SEED_HIGH = 2**31 - 1
 
 #: The Occ3D grid, used where an info file's metainfo does not state its own.
 OCC3D_GEOMETRY = dict(
@@ -58,6 +62,10 @@ class Occ3DPanopticNuScenesDataset(Det3DDataset):
         num_frames: frames per training clip (1 for stage 1, 3 for stage 2).
         camera_names: cameras of the rig (stored in the metainfo for the pipeline).
         filter_empty_gt: drop frames without boxes (False: every frame has occupancy labels).
+        clip_shared_aug: training: draw one seed per item (from numpy's global RNG, which mmengine
+            seeds per worker) and give it to every frame of the clip as ``aug_seed``, so that
+            ``LaGSImageAug`` draws the same augmentation for all frames (the release augments a
+            stage-2 clip once). False: each frame draws its own.
         Other arguments: see mmdet3d ``Det3DDataset``.
     """
 
@@ -77,11 +85,13 @@ class Occ3DPanopticNuScenesDataset(Det3DDataset):
         modality: dict | None = None,
         filter_empty_gt: bool = False,
         box_type_3d: str = 'LiDAR',
+        clip_shared_aug: bool = False,
         **kwargs,
     ) -> None:
         if num_frames < 1:
             raise ValueError(f'num_frames must be >= 1, got {num_frames}')
         self.num_frames = num_frames
+        self.clip_shared_aug = clip_shared_aug
         self.camera_names = tuple(camera_names) if camera_names is not None else self.DEFAULT_CAMERAS
         self._clips: list[list[int]] = []
         self._scenes: list[list[int]] = []
@@ -212,9 +222,14 @@ class Occ3DPanopticNuScenesDataset(Det3DDataset):
     def prepare_data(self, index: int):
         frames = self._clips[index]
         first_of_scene = {s[0] for s in self._scenes}
+        clip_seed = None
+        if self.clip_shared_aug and not self.test_mode:
+            clip_seed = int(np.random.randint(0, CLIP_SEED_HIGH))  # noqa: NPY002  (mmengine seeds it)
         out = []
         for k, f in enumerate(frames):
             info = self.get_data_info(f)
+            if clip_seed is not None:
+                info[AUG_SEED_KEY] = clip_seed
             info['sequence_start'] = (f in first_of_scene) if self.test_mode else (k == 0)
             info['box_type_3d'] = self.box_type_3d
             info['box_mode_3d'] = self.box_mode_3d
