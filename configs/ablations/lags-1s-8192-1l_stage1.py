@@ -5,7 +5,8 @@
 _base_ = ['../lags/lags-2s_v99_8xb1-12e_occ3d-nus-panoptic-stage1.py']
 
 model = dict(
-    # Only the fine stream: no coarse Gaussians, so no SMSA and no Gaussian cross-attention.
-    encoder=dict(streams=dict(_delete_=True, fine={{_base_.model.encoder.streams.fine}}), num_layers=1),
+    # Only the fine stream (lags_v99.py fine_only_encoder): no coarse Gaussians, so no SMSA and no
+    # Gaussian cross-attention.
+    encoder={{_base_.fine_only_encoder}},
     decoder=dict(with_gaussian_attn=False),
 )

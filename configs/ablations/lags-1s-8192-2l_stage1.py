@@ -3,4 +3,4 @@
 # Stage 1; train stage 2 with ./lags-1s-8192-2l_stage2.py.
 _base_ = ['./lags-1s-8192-1l_stage1.py']
 
-model = dict(encoder=dict(num_layers=2))
+model = dict(encoder=dict(num_layers=2, decode_layer=-2))

@@ -3,7 +3,7 @@
 _base_ = [
     '../_base_/models/lags_r50.py',
     '../_base_/datasets/occ3d_nuscenes_panoptic.py',
-    '../_base_/schedules/adamw_onecycle_12e.py',
+    '../_base_/schedules/release_onecycle_12e.py',
     '../_base_/default_runtime.py',
 ]
 
@@ -12,3 +12,8 @@ model = dict(grid=dict(frame={{_base_.grid_frame}}))
 
 val_evaluator = dict(type='Occ4DPanopticMetric', regions=('visible',))
 test_evaluator = dict(type='Occ4DPanopticMetric', regions=('visible', 'occupied'))
+
+# The release's seed and cudnn autotuning (the schedule base brings its optimiser, OneCycle + warm-up,
+# EMA of weights and BN statistics, and SyncBN).
+randomness = dict(seed=3407, deterministic=False)
+env_cfg = dict(cudnn_benchmark=True)

@@ -2,7 +2,7 @@
 # (`make data`: 40 x 40 x 8 grid of 0.8 m, 6 cameras at 64 x 112). Trains stage 1 on two CPU cores in
 # minutes: `mim train mmdet3d configs/lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py --gpus 0`.
 _base_ = [
-    '../_base_/models/lags_v99.py',
+    '../_base_/models/lags_compact.py',
     '../_base_/datasets/synthetic_panoptic.py',
     '../_base_/schedules/adamw_onecycle_12e.py',
     '../_base_/default_runtime.py',

@@ -70,7 +70,8 @@ def test_the_stage2_config_describes_the_ablation(name):
     assert model.refiner_loss.type == 'PFTrackRefinerLoss'
     cfg = Config.fromfile(_stage2(name))
     assert cfg.train_dataloader.dataset.num_frames == 3 and 'stage1' in cfg.load_from
-    assert tuple(cfg.load_from_partial.allow_missing) == ('refiner.',)  # only the refiner starts fresh
+    # only the refiner and the learned query features of the released stage 2 start fresh
+    assert tuple(cfg.load_from_partial.allow_missing) == ('refiner.', 'decoder.head.inst_content.')
     assert cfg.model.grid.frame == 'ego'  # Occ3D-nuScenes
 
 
@@ -84,7 +85,9 @@ def test_the_stage1_model_builds(name):
         model = MODELS.build(model_cfg)
     enc_type, fine_points, coarse, enc_layers, dec_layers, _ = EXPECTED[name]
     assert type(model.encoder).__name__ == enc_type
-    assert len(model.encoder.layers) == enc_layers and model.decoder.num_layers == dec_layers
+    transformer = getattr(model.encoder, 'transformer', None)  # the released two-stream transformer
+    layers = model.encoder.layers if transformer is None else transformer.layers
+    assert len(layers) == enc_layers and model.decoder.num_layers == dec_layers
     if fine_points is not None:
         assert model.encoder.samplers[0].num_points == fine_points
         assert model.encoder.provides_coarse_gaussians == coarse

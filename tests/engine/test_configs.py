@@ -10,6 +10,7 @@ by key name anywhere in the model (``_values``) or by a structural rule (``_grid
 from __future__ import annotations
 
 import ast
+import copy
 import glob
 import math
 import os.path as osp
@@ -34,6 +35,8 @@ SHIPPED = (
     'lags/lags-2s_v99_8xb1-12e_occ3d-nus-panoptic-perframe.py',
     'lags/lags-2s_v99_8xb1-12e_occ3d-waymo-panoptic-stage1.py',
     'lags/lags-2s_v99_8xb1-12e_occ3d-waymo-panoptic-stage2.py',
+    'lags/lags-2s_r50_8xb1-12e_occ3d-waymo-panoptic-stage1.py',
+    'lags/lags-2s_r50_8xb1-12e_occ3d-waymo-panoptic-stage2.py',
     'lags/lags-cotr_v99_8xb1-12e_occ3d-nus-panoptic-stage1.py',
     'lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py',
     'lags/lags-smoke_r18_1xb1-2e_synthetic-stage2.py',
@@ -239,6 +242,14 @@ def _stage1_ancestor(path: str) -> str | None:
     return None
 
 
+def _without_learned_query_feats(decoder: dict) -> dict:
+    decoder = copy.deepcopy(dict(decoder))
+    decoder['released_head'] = {
+        k: v for k, v in decoder['released_head'].items() if k != 'learned_query_feats'
+    }
+    return decoder
+
+
 @pytest.mark.parametrize('path', FULL_CONFIGS, ids=_rel)
 def test_stage2_loads_its_own_stage1_checkpoint(path):
     cfg = Config.fromfile(path)
@@ -254,11 +265,16 @@ def test_stage2_loads_its_own_stage1_checkpoint(path):
     expected = f'{work_dir}/epoch_{s1.train_cfg.max_epochs}.pth'
     assert cfg.load_from == expected, f'{where}: load_from={cfg.load_from!r}, stage 1 {name} saves {expected}'
     # The checkpoint fits: every stage-1 module is configured alike in stage 2 (stage 2 only adds
-    # modules, e.g. the tracker), and images are normalised alike.
+    # modules, e.g. the tracker, and the released decoder's learned query features, which
+    # load_from_partial lets start fresh), and images are normalised alike.
     for key, value in s1.model.items():
         if key == 'data_preprocessor':
             value = {k: v for k, v in value.items() if k != 'type'}
             got = {k: v for k, v in cfg.model[key].items() if k != 'type'}
+        elif key == 'decoder' and value.get('released_head') is not None:
+            value, got = (_without_learned_query_feats(d) for d in (value, cfg.model.get(key)))
+            if cfg.model.decoder.released_head.get('learned_query_feats'):
+                assert 'decoder.head.inst_content.' in cfg.load_from_partial.allow_missing, where
         else:
             got = cfg.model.get(key)
         assert got == value, f'{where}: model.{key} differs from {name}: {got} != {value}'
@@ -402,7 +418,10 @@ def test_paper_configs_carry_the_paper_values(path):
     # mmengine's own schedule keys.
     assert cfg.optim_wrapper.optimizer.lr == PAPER_LR, where
     assert cfg.optim_wrapper.optimizer.weight_decay == PAPER_WEIGHT_DECAY, where
-    assert cfg.optim_wrapper.clip_grad.max_norm == PAPER_CLIP, where
+    if cfg.model.get('tracker') is None:
+        assert cfg.optim_wrapper.clip_grad.max_norm == PAPER_CLIP, where
+    else:  # the release clips gradients in stage 1 only
+        assert cfg.optim_wrapper.clip_grad is None, where
     assert cfg.train_cfg.max_epochs == PAPER_EPOCHS, where
     if cfg.model.get('tracker') is not None:
         assert cfg.train_dataloader.dataset.num_frames == PAPER_CLIP_FRAMES, where

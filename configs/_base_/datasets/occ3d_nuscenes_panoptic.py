@@ -1,6 +1,6 @@
 # Occ3D-nuScenes 4D panoptic occupancy (infos from `tools/create_data.py nuscenes`).
-# Stage 1 trains on single frames with image augmentation; stage 2 overrides
-# `train_dataloader.dataset.num_frames=3` and drops the augmentation (`clip_train_dataset`).
+# Stage 1 trains on single frames with image augmentation; stage 2 trains on 3-frame clips with one
+# random scale / crop per clip and neither flips nor rotations (`clip_train_dataset`).
 dataset_type = 'Occ3DPanopticNuScenesDataset'
 data_root = 'data/nuscenes/'
 occ_range = [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4]
@@ -27,14 +27,26 @@ load_points = dict(
     type='LoadPointsFromFile', coord_type='LIDAR', load_dim=5, use_dim=5, backend_args=backend_args
 )
 load_images = dict(type='LaGSLoadMultiViewImages', camera_names=camera_names, backend_args=backend_args)
+# The release's image transform (its RandomScaleAndCropImages / ScaleAndCropImages on torchvision's
+# antialiased resized_crop): a box of image_size / scale source pixels, bottom-aligned (h_offset 1.0),
+# at a random column in training and centred at test time, resized to the network input, with K' in
+# the release's pixel-corner convention. Test: 1600 x 900 -> 800 x 320 keeps the bottom 640 rows.
+# Training draws one scale / crop and one flip per sample (shared by all cameras); each camera
+# rotates by its own angle.
+release_image_geometry = dict(geometry='crop_resize', antialias=True, intrinsics_convention='corner')
 train_image_aug = dict(
     type='LaGSImageAug',
     final_size=image_size,
     resize_range=(0.47, 0.625),
+    h_offset_range=(1.0, 1.0),
     flip_prob=0.5,
     rotate_range=(-5.4, 5.4),
+    share_across_cameras=('crop', 'flip'),
+    **release_image_geometry,
 )
-test_image_aug = dict(type='LaGSImageAug', final_size=image_size, test_mode=True)
+test_image_aug = dict(
+    type='LaGSImageAug', final_size=image_size, test_mode=True, test_h_offset=1.0, **release_image_geometry
+)
 depth_targets = dict(type='LaGSPointsToDepth', depth_range=depth_range)
 load_occ_gt = dict(
     type='LaGSLoadOccPanopticGT', grid_shape=grid_shape, num_classes=num_classes, backend_args=backend_args
@@ -67,16 +79,18 @@ test_pipeline = [
     pack_inputs,
 ]
 # Stage 2 trains on 3-frame clips (`train_dataloader = dict(dataset=clip_train_dataset)`). As in the
-# release, it keeps the random scale / crop of stage 1 but neither flips nor rotates; the labels are
-# filtered as in stage 1.
-# TODO(release): the release draws ONE scale and crop per sample, shared by all cameras and frames;
-# LaGSImageAug draws them per camera and the pipeline runs per frame.
+# release, it keeps the random scale / crop of stage 1 (0.47-0.625, bottom-aligned) but neither flips
+# nor rotates; the labels are filtered as in stage 1. One draw per clip: shared by all cameras, and by
+# all frames through the clip's `aug_seed` (`clip_shared_aug`).
 clip_image_aug = dict(
     type='LaGSImageAug',
     final_size=image_size,
     resize_range=train_image_aug['resize_range'],
+    h_offset_range=train_image_aug['h_offset_range'],
     flip_prob=0.0,
     rotate_range=(0.0, 0.0),
+    share_across_cameras=('crop', 'flip'),
+    **release_image_geometry,
 )
 clip_train_pipeline = [
     load_points,
@@ -88,7 +102,7 @@ clip_train_pipeline = [
     drop_invisible_instances,
     pack_inputs,
 ]
-clip_train_dataset = dict(num_frames=3, pipeline=clip_train_pipeline)
+clip_train_dataset = dict(num_frames=3, clip_shared_aug=True, pipeline=clip_train_pipeline)
 
 train_dataloader = dict(
     batch_size=1,

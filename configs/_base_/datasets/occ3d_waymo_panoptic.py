@@ -18,20 +18,32 @@ grid_frame = 'lidar'
 load_points = dict(
     type='LoadPointsFromFile', coord_type='LIDAR', load_dim=6, use_dim=5, backend_args=backend_args
 )
+# TODO(release): the release's loader stretches the 1920 x 886 side images to 1920 x 1280 (bilinear,
+# antialiased; cam2img rows scaled alike) before the crop; LaGSLoadMultiViewImages zero-pads them at
+# the bottom instead, so the bottom-aligned crop of a side camera differs from the release's.
 load_images = dict(
     type='LaGSLoadMultiViewImages',
     camera_names=camera_names,
     backend_args=backend_args,
     pad_to_common_size=True,  # side cameras are 1920 x 886, front ones 1920 x 1280
 )
+# The release's transform as for nuScenes (see there): RandomScaleAndCropImages(size=[256, 704],
+# scale=[0.345, 0.41], h_offset=[1.0, 1.0]) for training, ScaleAndCropImages(size=[256, 704],
+# h_offset=1.0) for testing (1920 x 1280 -> 704 x 256 keeps the bottom 698 rows).
+release_image_geometry = dict(geometry='crop_resize', antialias=True, intrinsics_convention='corner')
 train_image_aug = dict(
     type='LaGSImageAug',
     final_size=image_size,
-    resize_range=(0.345, 0.41),  # the release's RandomScaleAndCropImages(scale=[0.345, 0.41])
+    resize_range=(0.345, 0.41),
+    h_offset_range=(1.0, 1.0),
     flip_prob=0.5,
     rotate_range=(-5.4, 5.4),
+    share_across_cameras=('crop', 'flip'),
+    **release_image_geometry,
 )
-test_image_aug = dict(type='LaGSImageAug', final_size=image_size, test_mode=True)
+test_image_aug = dict(
+    type='LaGSImageAug', final_size=image_size, test_mode=True, test_h_offset=1.0, **release_image_geometry
+)
 load_occ_gt = dict(
     type='LaGSLoadOccPanopticGT', grid_shape=grid_shape, num_classes=num_classes, backend_args=backend_args
 )
@@ -58,13 +70,17 @@ test_pipeline = [
     to_grid_frame,
     _shared_pack,
 ]
-# Stage 2: the stage-1 random scale / crop without flip and rotation, labels filtered (see nuScenes).
+# Stage 2: the stage-1 random scale / crop without flip and rotation, one draw per clip, labels
+# filtered (see nuScenes).
 clip_image_aug = dict(
     type='LaGSImageAug',
     final_size=image_size,
     resize_range=train_image_aug['resize_range'],
+    h_offset_range=train_image_aug['h_offset_range'],
     flip_prob=0.0,
     rotate_range=(0.0, 0.0),
+    share_across_cameras=('crop', 'flip'),
+    **release_image_geometry,
 )
 clip_train_pipeline = [
     load_points,
@@ -76,7 +92,7 @@ clip_train_pipeline = [
     _shared_drop,
     _shared_pack,
 ]
-clip_train_dataset = dict(num_frames=3, pipeline=clip_train_pipeline)
+clip_train_dataset = dict(num_frames=3, clip_shared_aug=True, pipeline=clip_train_pipeline)
 train_dataloader = dict(
     dataset=dict(
         type=dataset_type, data_root=data_root, ann_file='waymo_infos_train.pkl', camera_names=camera_names,
@@ -95,16 +111,26 @@ test_dataloader = val_dataloader
 # the coarse stream's camera embedding (num_cams=6) covers the 5 Waymo cameras.
 waymo_free_label = 15
 waymo_thing_classes = (1, 2, 4)  # vehicle, pedestrian, cyclist
+# The release weights the Waymo classes (its voxel and Gaussian semantic losses; free last).
+waymo_class_weights = [
+    21.996729830048952, 7.504469780801267, 10.597629961083673, 12.18107968968811, 15.143940258446506,
+    13.035521328502758, 9.861234292376812, 13.64431851057796, 15.121236434460473, 21.996729830048952,
+    6.201671013759701, 5.7420517938838325, 9.768712859518626, 3.4607400626606317, 4.152268220983671, 1.0,
+]  # fmt: skip
 waymo_model = dict(
     grid=dict(frame=grid_frame),
     encoder=dict(
         num_classes=num_classes,
         free_class=waymo_free_label,
+        merge=dict(num_classes=num_classes),
+        loss_semantic=dict(class_weight=waymo_class_weights),
+        loss_voxel=dict(num_classes=num_classes, class_weight=waymo_class_weights),
     ),
     decoder=dict(
         thing_classes=waymo_thing_classes,
         stuff_classes=(0, 3, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14),
         free_label=waymo_free_label,
+        semantic_classes=tuple(range(num_classes)),  # released: semantic queries over every class
     ),
 )
 _waymo_metric = dict(

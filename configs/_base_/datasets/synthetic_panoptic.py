@@ -45,7 +45,8 @@ train_pipeline = [
 ]
 # The rendered images already have the network's size: no test-time resize.
 test_pipeline = [load_points, load_images, depth_targets, load_occ_gt, to_grid_frame, _shared_pack]
-clip_train_dataset = dict(num_frames=3, pipeline=test_pipeline)
+# Clips without augmentation: no per-clip draw (clip_shared_aug) to share.
+clip_train_dataset = dict(num_frames=3, clip_shared_aug=False, pipeline=test_pipeline)
 train_dataloader = dict(
     num_workers=0,
     persistent_workers=False,

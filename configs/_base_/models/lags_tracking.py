@@ -9,15 +9,21 @@ lags_tracker = dict(
     output_score_thr=0.2,
     per_frame=False,  # True: the Per-Frame baseline (fresh ids every frame)
 )
-# grid / embed_dims / num_classes come from the model (LaGS.__init__).
+# grid / embed_dims / num_classes come from the model (LaGS.__init__). The released ST-Refiner
+# (PF-Track's spatio-temporal reasoner: history, spatial and future transformers of 2 layers each,
+# FFN 1024, 2-layer heads; boxes normalised over the released box range).
 lags_refiner = dict(
     type='PFTrackRefiner',
+    variant='released',
     num_heads=8,
-    ffn_dims=512,
+    ffn_dims=1024,
     num_history=3,
     num_future=8,
     num_history_layers=2,
     num_future_layers=2,
+    num_reg_fcs=2,
+    dropout=0.1,
+    pc_range=[-51.2, -51.2, -1.0, 51.2, 51.2, 5.4],
     enabled=True,  # False: the refiner ablation
 )
 # PF-Track's memory-bank (class + box) and trajectory losses; thing classes come from the decoder.
@@ -28,10 +34,16 @@ lags_refiner_loss = dict(
     traj_loss=dict(type='mmdet.L1Loss', loss_weight=0.5),
     box_code_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2],
 )
-# The stage-2 model delta shared by every stage-2 config: clips, tracker, refiner and its losses.
+# The release averages the masked trajectory L1 over every (query, step, xy) value.
+lags_released_refiner_loss = dict(lags_refiner_loss, traj_normalizer='all_values')
+# The stage-2 model delta shared by every stage-2 paper config: clips, tracker, refiner and its losses,
+# and the learned instance query features of the released stage 2 (query_feat_embedding).
 lags_stage2_model = dict(
     data_preprocessor=dict(type='LaGSClipDataPreprocessor'),
+    decoder=dict(released_head=dict(learned_query_feats=True)),
     tracker=lags_tracker,
     refiner=lags_refiner,
-    refiner_loss=lags_refiner_loss,
+    refiner_loss=lags_released_refiner_loss,
 )
+# What a stage-2 paper config starts fresh when it loads its stage-1 checkpoint.
+lags_stage2_new_modules = ('refiner.', 'decoder.head.inst_content.')

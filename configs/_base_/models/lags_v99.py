@@ -1,6 +1,9 @@
-# LaGS-2s with VoVNetV2-99 on Occ3D-nuScenes: the paper's final configuration (docs/architecture.md).
+# LaGS-2s with VoVNetV2-99 on Occ3D-nuScenes: the released architecture (the authors' lags_2s-v99-*
+# checkpoints), block for block, so that tools/convert_official_checkpoint.py's output loads strictly
+# (docs/parity.md: every block, its official key prefix and the released-vs-paper-text options).
 # Every stage is a registered module; swap one by editing its dict (e.g. `encoder` -> COTREncoder).
 # `model.grid` is the one description of the voxel grid: the detector hands it to every stage.
+# ./lags_compact.py keeps this package's compact blocks (the CPU smoke model's base).
 grid_range = [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4]
 voxel_size = [0.4, 0.4, 0.4]
 embed_dims = 256
@@ -9,15 +12,29 @@ num_occ_classes = 18  # 0 others ... 16 vegetation, 17 free
 free_label = 17
 thing_classes = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10)
 stuff_classes = (0, 11, 12, 13, 14, 15, 16)
+# Released: the semantic queries classify over every class (things as regions, and free).
+semantic_classes = tuple(range(num_occ_classes))
+# The released box / position normalisation ranges (pc_range of the boxes, refiner and decoder).
+box_range = [-51.2, -51.2, -1.0, 51.2, 51.2, 5.4]
 
 # Loss and matching-cost building blocks of the decoder criterion (the weights are set below).
 _focal_loss = dict(type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0, alpha=0.25)
 _mask_bce_loss = dict(type='mmdet.CrossEntropyLoss', use_sigmoid=True)
 _dice_loss = dict(type='mmdet.DiceLoss', use_sigmoid=True, activate=True, naive_dice=True, eps=1.0)
-_mask_match_costs = [  # mask BCE 1 + dice 1, for both query kinds
+# Released matching: dice cost eps 1e-3 (the release's InstanceMaskDiceCost default), over every
+# visible voxel (num_match_points=None).
+_dice_cost_eps = 1e-3
+_inst_mask_match_costs = [  # mask BCE 1 + dice 1
     dict(type='mmdet.CrossEntropyLossCost', use_sigmoid=True, weight=1.0),
-    dict(type='mmdet.DiceCost', pred_act=True, eps=1.0, naive_dice=True, weight=1.0),
+    dict(type='mmdet.DiceCost', pred_act=True, eps=_dice_cost_eps, naive_dice=True, weight=1.0),
 ]
+_sem_match_costs = [  # released semantic matcher: focal class 2 + mask BCE 5 + dice 5
+    dict(type='mmdet.FocalLossCost', alpha=0.25, gamma=2.0, weight=2.0),
+    dict(type='mmdet.CrossEntropyLossCost', use_sigmoid=True, weight=5.0),
+    dict(type='mmdet.DiceCost', pred_act=True, eps=_dice_cost_eps, naive_dice=True, weight=5.0),
+]
+# Released Gaussian heads: 2-hidden-layer MLPs (class with LayerNorm, geometry without, feature with).
+_gaussian_head = dict(decoder='mlp', num_hidden_layers=2)
 
 model = dict(
     type='LaGS',
@@ -31,26 +48,35 @@ model = dict(
         bgr_to_rgb=True,
         pad_size_divisor=32,
     ),
-    # Stage 1: VoVNetV2-99 (eSE); stages 4-5 fused by the CP-FPN into one 256-channel level.
+    # Stage 1: VoVNetV2-99 (eSE); stages 4-5 fused by the released FPN into one 256-channel level.
     img_backbone=dict(type='VoVNetV2', depth=99, out_indices=(2, 3), frozen_stages=-1, norm_eval=True),
-    img_neck=dict(type='LaGSCPFPN', in_channels=[768, 1024], out_channels=embed_dims, num_outs=1),
+    img_neck=dict(type='LaGSFPN', in_channels=[768, 1024], out_channels=embed_dims, num_outs=1),
     lss_level=0,
-    # Stages 2-3: depth head (92 bins over [1, 45] m) + LSS lifting into 200 x 200 x 16.
+    # Stages 2-3: camera-aware depth net (92 bins over [1, 45] m) + LSS lifting into 200 x 200 x 16.
     view_transformer=dict(
         type='LSSViewTransformer',
         in_channels=embed_dims,
-        depth_head=dict(type='LaGSDepthHead', mid_channels=256, context_channels=256, num_bins=92),
+        depth_head=dict(type='CameraAwareDepthNet', mid_channels=256, context_channels=256),
         loss_depth=dict(type='LaGSDepthLoss', loss_weight=1.0),
         num_bins=92,
         depth_min=1.0,
         depth_max=45.0,
         downsample=16,
     ),
-    # Stage 4: 3D ResNet pyramid V0 (32, 200, 200, 16), V1 (64, 100, 100, 8), V2 (96, 50, 50, 4).
+    # Stage 4: 3D ResNet pyramid V0 (32, 200, 200, 16), V1 (64, 100, 100, 8), V2 (96, 50, 50, 4); the
+    # first block of every stage has a 3x3x3 conv + BN shortcut (released).
     voxel_backbone=dict(
-        type='VoxelFPN', in_channels=256, num_blocks=(1, 2, 4), channels=(32, 64, 96), strides=(1, 2, 2)
+        type='VoxelFPN',
+        in_channels=256,
+        num_blocks=(1, 2, 4),
+        channels=(32, 64, 96),
+        strides=(1, 2, 2),
+        shortcut_kernel=3,
+        always_shortcut=True,
     ),
-    # Stages 5-13: fine (8192 Gaussians from V0) and coarse (512 from V2) streams, 4 layers, SMSA.
+    # Stages 5-13: fine (8192 Gaussians from V0) and coarse (512 from V2) streams through the released
+    # hierarchical transformer (4 layers x 9 post-norm ops), decoded from the penultimate layer,
+    # splatted, aggregated with the pyramid (U-Net) and fused.
     encoder=dict(
         type='LatentGaussianEncoder',
         streams=dict(
@@ -59,20 +85,16 @@ model = dict(
                 in_channels=32,
                 num_points=8192,
                 scale_range=(0.1, 1.5),
-                layer=dict(
-                    type='LaGSFineStreamLayer',
-                    num_heads=8,
-                    window=1024,
-                    ffn_channels=512,
-                    sca_cfg=dict(num_heads=8, num_points=8),
-                ),
+                query_proj=dict(),
+                head=_gaussian_head,
             ),
             coarse=dict(
                 level=2,
                 in_channels=96,
                 num_points=512,
                 scale_range=(1.0, 3.0),
-                layer=dict(type='LaGSCoarseStreamLayer', num_heads=8, ffn_channels=512, num_cams=num_cams),
+                query_proj=dict(),
+                head=_gaussian_head,
             ),
         ),
         num_layers=4,
@@ -80,12 +102,35 @@ model = dict(
         num_classes=num_occ_classes,
         free_class=free_label,
         img_levels=(0,),
-        smsa=dict(num_heads=8, window=1024),
+        transformer=dict(
+            type='LaGSHierarchicalGaussianTransformer', img_channels=(embed_dims,), cross_attn_level=0
+        ),
+        decode_layer=-2,
+        keypoint_feats='features',
+        keypoint_coords='sampled',
+        serialize_queries=dict(depth=8, order='hilbert'),
         splatter=dict(cutoff=3.0),
-        merge=dict(pyramid_channels=(32, 64, 96), decoder_channels=(embed_dims, 64, 96)),
-        loss_semantic=dict(type='GaussianSemanticLoss', loss_weight=10.0, free_weight=0.25),
+        merge=dict(
+            type='LaGSVoxelAggregateFuse',
+            pyramid_channels=(32, 64, 96),
+            out_channels=embed_dims,
+            num_classes=num_occ_classes,
+        ),
+        coarse_stream='coarse',
+        # Released: the Gaussian semantic loss over every voxel (mean over voxels, probabilities
+        # clamped) and the dense voxel cross-entropy on the voxel predictor (camera mask), weight 10.
+        loss_semantic=dict(
+            type='GaussianSemanticLoss',
+            loss_weight=10.0,
+            free_weight=0.25,
+            visible_only=False,
+            normalize='count',
+            clamp_max=True,
+        ),
+        loss_voxel=dict(type='LaGSVoxelCELoss', num_classes=num_occ_classes, loss_weight=10.0),
     ),
-    # Stage 14: 500 instance + 100 semantic queries, 4 layers, Hungarian matching + deep supervision.
+    # Stage 14: the released dual-stream tracking head: 500 instance + 100 semantic queries, 4 layers of
+    # 12 ops, Hungarian matching + deep supervision.
     decoder=dict(
         type='TrackOccDecoder',
         num_instance_queries=500,
@@ -96,13 +141,18 @@ model = dict(
         ffn_dims=1024,
         deform_heads=8,
         deform_points=4,
+        dropout=0.1,
         num_feature_levels=1,
+        image_level=0,
         thing_classes=thing_classes,
         stuff_classes=stuff_classes,
         free_label=free_label,
+        semantic_classes=semantic_classes,
+        # stage 1 (f1): instance query features start at zero; stage 2 learns them (lags_tracking.py)
+        released_head=dict(learned_query_feats=False, pc_range=box_range),
         criterion=dict(
             type='LaGSPanopticCriterion',
-            num_match_points=12544,  # Mask2Former's point count for the matching costs
+            num_match_points=None,  # released: the matching costs over every visible voxel
             box_code_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2],  # PETR: velocity 0.2
             inst_cls_loss=dict(_focal_loss, loss_weight=2.0),
             inst_box_loss=dict(type='mmdet.L1Loss', loss_weight=0.25),
@@ -117,12 +167,47 @@ model = dict(
                 match_costs=[
                     dict(type='mmdet.FocalLossCost', alpha=0.25, gamma=2.0, weight=2.0),
                     dict(type='LaGSBBox3DL1Cost', weight=0.25),
-                    *_mask_match_costs,
+                    *_inst_mask_match_costs,
                 ],
             ),
-            sem_assigner=dict(type='LaGSHungarianAssigner3D', match_costs=_mask_match_costs),
+            sem_assigner=dict(type='LaGSHungarianAssigner3D', match_costs=_sem_match_costs),
         ),
     ),
-    # Stage 18: the inference merge; its classes come from the decoder.
-    panoptic_fusion_head=dict(type='LaGSPanopticFusionHead', score_thr=0.2, mask_thr=0.5, stuff_mask_thr=0.5),
+    # Stage 18: the inference merge (released: one joint argmax over instance and semantic queries);
+    # its classes come from the decoder.
+    panoptic_fusion_head=dict(
+        type='LaGSPanopticFusionHead', score_thr=0.2, mask_thr=0.5, stuff_mask_thr=0.5, merge_mode='joint'
+    ),
+)
+
+# The one-stream encoder of the ablations (configs/ablations/lags-1s-*): the released hierarchical
+# transformer interleaves two streams, so one fine stream runs this package's fine-stream layer
+# (sliding-window self-attention, deformable image cross-attention, FFN 512) at the released widths;
+# one layer, decoded from its only layer (the deeper ablations set num_layers and decode_layer=-2,
+# the released penultimate-layer decoding, on top).
+fine_only_encoder = dict(
+    num_layers=1,
+    decode_layer=-1,
+    streams=dict(
+        _delete_=True,
+        fine=dict(
+            level=0,
+            in_channels=32,
+            num_points=8192,
+            scale_range=(0.1, 1.5),
+            query_proj=dict(),
+            head=_gaussian_head,
+            layer=dict(
+                type='LaGSFineStreamLayer',
+                num_heads=8,
+                window=1024,
+                ffn_channels=512,
+                sca_cfg=dict(num_heads=8, num_points=8),
+            ),
+        ),
+    ),
+    transformer=None,
+    coarse_stream=None,
+    keypoint_feats='query',
+    keypoint_coords='means',
 )

@@ -17,7 +17,7 @@ GRID = (8, 8, 4)
 #: The grid of the decoder tests: the paper's range in 8 x 8 x 4 voxels (10 x 10 x 1.6 m).
 TEST_GRID = GridSpec((-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), (10.0, 10.0, 1.6))
 REPO_ROOT = osp.dirname(osp.dirname(osp.dirname(osp.dirname(osp.abspath(__file__)))))
-PAPER_MODEL = osp.join(REPO_ROOT, 'configs', '_base_', 'models', 'lags_v99.py')
+PAPER_MODEL = osp.join(REPO_ROOT, 'configs', '_base_', 'models', 'lags_compact.py')
 
 
 def paper_criterion_cfg(**overrides) -> dict:

@@ -25,7 +25,7 @@ PAPER_MODEL = osp.join(
     'configs',
     '_base_',
     'models',
-    'lags_v99.py',
+    'lags_compact.py',
 )
 
 

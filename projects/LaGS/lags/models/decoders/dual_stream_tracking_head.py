@@ -84,6 +84,7 @@ class LaGSDualStreamTrackingHead(BaseModule):
         clamp_voxel_reference_points: bool = True,
         perspective_embedding: dict | None = None,
         cls_prior_prob: float = 0.01,
+        with_keypoint_attn: bool = True,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
@@ -122,7 +123,10 @@ class LaGSDualStreamTrackingHead(BaseModule):
         pe_cfg['embed_dims'] = embed_dims
         self.img_perspective_embedding: LaGSPETRPositionEmbedding3D = MODELS.build(pe_cfg)
         self.img_sine_embedding = LaGSMultiViewSineEmbedding(embed_dims, num_feats=pos_num_feats)
-        self.keypoint_pos_mlp = MLP(3 * pos_num_feats, embed_dims, embed_dims, 2)
+        self.with_keypoint_attn = with_keypoint_attn
+        self.keypoint_pos_mlp = (
+            MLP(3 * pos_num_feats, embed_dims, embed_dims, 2) if with_keypoint_attn else None
+        )
         self.input_proj = nn.Conv2d(in_channels, embed_dims, kernel_size=1)
 
         layer_cfg = dict(
@@ -131,7 +135,7 @@ class LaGSDualStreamTrackingHead(BaseModule):
             ffn_dims=ffn_dims,
             deform_heads=deform_heads,
             deform_points=deform_points,
-            with_gaussian_attn=True,
+            with_gaussian_attn=with_keypoint_attn,
             dropout=dropout,
             op_order='released',
             voxel_attn_cfg=dict(offset_unit=0.5, value_proj_bias=True),
@@ -217,8 +221,8 @@ class LaGSDualStreamTrackingHead(BaseModule):
         volume: Tensor,
         img2lidar: Tensor,
         img_shape: tuple[int, int],
-        keypoint_feats: Tensor,
-        keypoint_coords01: Tensor,
+        keypoint_feats: Tensor | None,
+        keypoint_coords01: Tensor | None,
         inst_feats: Tensor | None = None,
         inst_pos: Tensor | None = None,
         inst_ref01: Tensor | None = None,
@@ -233,7 +237,8 @@ class LaGSDualStreamTrackingHead(BaseModule):
             img2lidar: (B, N, 4, 4) augmented-image (u*d, v*d, d, 1) -> ego/grid frame.
             img_shape: (H, W) input image size in pixels; img_padding (left, right, top, bottom) pixels.
             keypoint_feats: (B, G, C) coarse Gaussian features; keypoint_coords01 (B, G, 3) their
-                centres in [0, 1] of ``voxel_range`` (x, y, z).
+                centres in [0, 1] of ``voxel_range`` (x, y, z); both None without ``with_keypoint_attn``
+                (a dense encoder such as COTR has no Gaussians).
             inst_feats / inst_pos / inst_ref01: (B, Q, C) / (B, Q, C) / (B, Q, 3) instance (track)
                 queries, references in [0, 1] of ``pc_range``; None: the learned queries.
             trace: optional dict receiving intermediate tensors (parity tests).
@@ -259,7 +264,13 @@ class LaGSDualStreamTrackingHead(BaseModule):
         feats = self.input_proj(img_feats.flatten(0, 1)).view(bsz, ncam, self.embed_dims, h, w)
         padding = self.padding_mask((bsz, ncam, h, w), img_shape, img_padding, img_feats.device)
         img_pos = self.image_embedding(feats, img2lidar, img_shape, padding)
-        keypoint_pos = self.keypoint_pos_mlp(self.sine_pos(keypoint_coords01).to(keypoint_feats.dtype))
+        keypoint_pos = None
+        if self.with_keypoint_attn:
+            if keypoint_feats is None or keypoint_coords01 is None:
+                raise ValueError(
+                    'the head cross-attends to keypoints: pass keypoint_feats / keypoint_coords01'
+                )
+            keypoint_pos = self.keypoint_pos_mlp(self.sine_pos(keypoint_coords01).to(keypoint_feats.dtype))
         if trace is not None:
             trace.update(input_proj=feats, image_pos=img_pos, keypoint_pos=keypoint_pos)
 

@@ -131,6 +131,7 @@ class TrackOccDecoder(BaseModule):
                     in_channels=embed_dims,
                     pos_num_feats=pos_num_feats,
                     voxel_range=tuple(self.grid.range),
+                    with_keypoint_attn=with_gaussian_attn,
                 )
             )
             return
@@ -356,6 +357,23 @@ class TrackOccDecoder(BaseModule):
         lo, hi = points01.new_tensor(pc[:3]), points01.new_tensor(pc[3:])
         return self.grid.normalise(lo + points01 * (hi - lo))
 
+    def query_pos(self, ref_points01: Tensor) -> Tensor:
+        """The released head's positional embedding of instance queries at ``ref_points01``.
+
+        Args:
+            ref_points01: (..., 3) reference points in [0, 1] over the grid (as the decoder outputs
+                them in ``inst_ref_points``).
+
+        Returns:
+            (..., C): ``query_embedding(sine(ref in [0, 1] of pc_range))``, what the released
+            ST-Refiner takes as the queries' position (``PFTrackRefiner(variant='released')``).
+        """
+        if not self.released:
+            raise RuntimeError('TrackOccDecoder.query_pos needs the released head (released_head=dict(...))')
+        head: LaGSDualStreamTrackingHead = self.head
+        ref = self._grid01_to_pc01(ref_points01)
+        return head.inst_pos_mlp(head.sine_pos(ref).to(head.inst_ref.weight.dtype))
+
     def _forward_released(
         self,
         volume: Tensor,
@@ -374,7 +392,7 @@ class TrackOccDecoder(BaseModule):
                 f'TrackOccDecoder was built for {self.num_feature_levels} image feature levels, '
                 f'got {len(img_feats)}'
             )
-        if gauss_feats is None or gauss_means is None:
+        if self.with_gaussian_attn and (gauss_feats is None or gauss_means is None):
             raise ValueError(
                 'the released head cross-attends to the coarse Gaussians: pass gauss_feats/means'
             )
@@ -399,8 +417,12 @@ class TrackOccDecoder(BaseModule):
             volume=volume,
             img2lidar=torch.linalg.inv(lidar2img.to(geometry_dtype)),
             img_shape=img_shape,
-            keypoint_feats=gauss_feats,
-            keypoint_coords01=self.grid.normalise(gauss_means.to(geometry_dtype)).to(gauss_feats.dtype),
+            keypoint_feats=gauss_feats if self.with_gaussian_attn else None,
+            keypoint_coords01=(
+                self.grid.normalise(gauss_means.to(geometry_dtype)).to(gauss_feats.dtype)
+                if self.with_gaussian_attn
+                else None
+            ),
             inst_feats=feats,
             inst_pos=pos,
             inst_ref01=ref,

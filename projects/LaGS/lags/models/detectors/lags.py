@@ -155,6 +155,7 @@ class LaGS(Base3DDetector):
                 thing_classes=classes.thing,
                 stuff_classes=classes.stuff,
                 free_label=classes.free,
+                semantic_classes=classes.semantic,
             )
         )
         # The runtime tracker is explicit per-sequence state (not an nn.Module: nothing to learn or
@@ -311,7 +312,12 @@ class LaGS(Base3DDetector):
         return dict(num_history=self.refiner.num_history, num_future=self.refiner.num_future)
 
     def _refine(self, frame: LaGSTrackInstances) -> LaGSTrackInstances:
-        return frame if self.refiner is None else self.refiner(frame)
+        if self.refiner is None:
+            return frame
+        if getattr(self.refiner, 'variant', None) == 'released':
+            # The released ST-Refiner attends across tracks with the decoder's query positions.
+            return self.refiner(frame, self.decoder.query_pos(frame.ref_points))
+        return self.refiner(frame)
 
     def _mover(self):
         if self.runtime_tracker is None:

@@ -1,5 +1,6 @@
 """Gaussian decoding (stage 11): latent point features -> Gaussian parameters."""
 
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -113,7 +114,7 @@ class GaussianDecodingHead(BaseModule):
             self.geometry_decoder = query_mlp(embed_dims, sum(GEOMETRY_SPLIT), num_hidden_layers, False)
             self.feature_decoder = query_mlp(embed_dims, feat_channels, num_hidden_layers, True)
             if semantic_prior is not None:
-                bias = -torch.log(torch.tensor((1.0 - semantic_prior) / semantic_prior)).item()
+                bias = -math.log((1.0 - semantic_prior) / semantic_prior)
                 nn.init.constant_(self.semantic_decoder[-1].bias, bias)
 
     def _build_linear(self, embed_dims: int, feat_channels: int, num_sem_classes: int) -> None:

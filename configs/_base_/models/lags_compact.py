@@ -1,0 +1,130 @@
+# LaGS with the compact blocks: every stage of the paper at its published widths, in this package's own
+# compact design (single-linear Gaussian heads, pre-norm stream layers, U-Net merge, compact
+# refiner). It is the base of the CPU smoke model (configs/lags/lags-smoke_*), which trains in
+# minutes; the paper configs use ./lags_v99.py, the released architecture block for block
+# (docs/parity.md lists what differs).
+grid_range = [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4]
+voxel_size = [0.4, 0.4, 0.4]
+embed_dims = 256
+num_cams = 6
+num_occ_classes = 18  # 0 others ... 16 vegetation, 17 free
+free_label = 17
+thing_classes = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10)
+stuff_classes = (0, 11, 12, 13, 14, 15, 16)
+
+# Loss and matching-cost building blocks of the decoder criterion (the weights are set below).
+_focal_loss = dict(type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0, alpha=0.25)
+_mask_bce_loss = dict(type='mmdet.CrossEntropyLoss', use_sigmoid=True)
+_dice_loss = dict(type='mmdet.DiceLoss', use_sigmoid=True, activate=True, naive_dice=True, eps=1.0)
+_mask_match_costs = [  # mask BCE 1 + dice 1, for both query kinds
+    dict(type='mmdet.CrossEntropyLossCost', use_sigmoid=True, weight=1.0),
+    dict(type='mmdet.DiceCost', pred_act=True, eps=1.0, naive_dice=True, weight=1.0),
+]
+
+model = dict(
+    type='LaGS',
+    # 'lidar': grid, labels and GT boxes in the LiDAR frame; the Occ3D-nuScenes configs use 'ego'
+    # (it must equal the pipeline's LaGSGridFrame frame; the model checks it on every sample).
+    grid=dict(range=grid_range, voxel_size=voxel_size, frame='lidar'),
+    data_preprocessor=dict(
+        type='Det3DDataPreprocessor',
+        mean=[123.675, 116.28, 103.53],
+        std=[58.395, 57.12, 57.375],
+        bgr_to_rgb=True,
+        pad_size_divisor=32,
+    ),
+    # Stage 1: VoVNetV2-99 (eSE); stages 4-5 fused by the CP-FPN into one 256-channel level.
+    img_backbone=dict(type='VoVNetV2', depth=99, out_indices=(2, 3), frozen_stages=-1, norm_eval=True),
+    img_neck=dict(type='LaGSCPFPN', in_channels=[768, 1024], out_channels=embed_dims, num_outs=1),
+    lss_level=0,
+    # Stages 2-3: depth head (92 bins over [1, 45] m) + LSS lifting into 200 x 200 x 16.
+    view_transformer=dict(
+        type='LSSViewTransformer',
+        in_channels=embed_dims,
+        depth_head=dict(type='LaGSDepthHead', mid_channels=256, context_channels=256, num_bins=92),
+        loss_depth=dict(type='LaGSDepthLoss', loss_weight=1.0),
+        num_bins=92,
+        depth_min=1.0,
+        depth_max=45.0,
+        downsample=16,
+    ),
+    # Stage 4: 3D ResNet pyramid V0 (32, 200, 200, 16), V1 (64, 100, 100, 8), V2 (96, 50, 50, 4).
+    voxel_backbone=dict(
+        type='VoxelFPN', in_channels=256, num_blocks=(1, 2, 4), channels=(32, 64, 96), strides=(1, 2, 2)
+    ),
+    # Stages 5-13: fine (8192 Gaussians from V0) and coarse (512 from V2) streams, 4 layers, SMSA.
+    encoder=dict(
+        type='LatentGaussianEncoder',
+        streams=dict(
+            fine=dict(
+                level=0,
+                in_channels=32,
+                num_points=8192,
+                scale_range=(0.1, 1.5),
+                layer=dict(
+                    type='LaGSFineStreamLayer',
+                    num_heads=8,
+                    window=1024,
+                    ffn_channels=512,
+                    sca_cfg=dict(num_heads=8, num_points=8),
+                ),
+            ),
+            coarse=dict(
+                level=2,
+                in_channels=96,
+                num_points=512,
+                scale_range=(1.0, 3.0),
+                layer=dict(type='LaGSCoarseStreamLayer', num_heads=8, ffn_channels=512, num_cams=num_cams),
+            ),
+        ),
+        num_layers=4,
+        embed_dims=embed_dims,
+        num_classes=num_occ_classes,
+        free_class=free_label,
+        img_levels=(0,),
+        smsa=dict(num_heads=8, window=1024),
+        splatter=dict(cutoff=3.0),
+        merge=dict(pyramid_channels=(32, 64, 96), decoder_channels=(embed_dims, 64, 96)),
+        loss_semantic=dict(type='GaussianSemanticLoss', loss_weight=10.0, free_weight=0.25),
+    ),
+    # Stage 14: 500 instance + 100 semantic queries, 4 layers, Hungarian matching + deep supervision.
+    decoder=dict(
+        type='TrackOccDecoder',
+        num_instance_queries=500,
+        num_semantic_queries=100,
+        num_layers=4,
+        embed_dims=embed_dims,
+        num_heads=8,
+        ffn_dims=1024,
+        deform_heads=8,
+        deform_points=4,
+        num_feature_levels=1,
+        thing_classes=thing_classes,
+        stuff_classes=stuff_classes,
+        free_label=free_label,
+        criterion=dict(
+            type='LaGSPanopticCriterion',
+            num_match_points=12544,  # Mask2Former's point count for the matching costs
+            box_code_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2],  # PETR: velocity 0.2
+            inst_cls_loss=dict(_focal_loss, loss_weight=2.0),
+            inst_box_loss=dict(type='mmdet.L1Loss', loss_weight=0.25),
+            # mmdet's sigmoid CrossEntropyLoss passes class_weight to BCE as its positive weight.
+            inst_mask_loss=dict(_mask_bce_loss, class_weight=[8.0], loss_weight=100.0),
+            inst_dice_loss=dict(_dice_loss, loss_weight=5.0),
+            sem_cls_loss=dict(_focal_loss, loss_weight=2.0),
+            sem_mask_loss=dict(_mask_bce_loss, class_weight=None, loss_weight=5.0),
+            sem_dice_loss=dict(_dice_loss, loss_weight=5.0),
+            inst_assigner=dict(
+                type='LaGSHungarianAssigner3D',
+                match_costs=[
+                    dict(type='mmdet.FocalLossCost', alpha=0.25, gamma=2.0, weight=2.0),
+                    dict(type='LaGSBBox3DL1Cost', weight=0.25),
+                    *_mask_match_costs,
+                ],
+            ),
+            sem_assigner=dict(type='LaGSHungarianAssigner3D', match_costs=_mask_match_costs),
+        ),
+    ),
+    # Stage 18: the inference merge; its classes come from the decoder.
+    panoptic_fusion_head=dict(type='LaGSPanopticFusionHead', score_thr=0.2, mask_thr=0.5, stuff_mask_thr=0.5),
+)
