@@ -10,11 +10,12 @@ Scene: the paper's two streams, 8192 fine Gaussians (scales 0.1-1.5 m) and 512 c
   its centre voxel, the bound GaussianFormer-2's splatting op uses, with the Mahalanobis test
   evaluated at every voxel of the cube (``box_scan=True``), on the chunked PyTorch engine.
 
-Each bound runs on both engines of ``splat_with_footprints`` (on CPU): the chunked PyTorch path
-(pairs as tensors, C-wide work as CSR sparse products) and the fused CPU kernel (the default on
-CPU). The table gives every variant against the baseline, so the gain of the bound (same engine,
-other bound) and of the engine (same bound, other engine) can be read apart; a float64 check on a
-small scene confirms that all variants compute the same volumes and gradients.
+Each bound runs on the engines of ``splat_with_footprints`` for the device: on CPU the chunked
+PyTorch path (pairs as tensors, C-wide work as CSR sparse products) and the fused CPU kernel (the
+default on CPU); on CUDA the chunked PyTorch path and the Triton kernels (the default on CUDA where
+triton is installed). The table gives every variant against the baseline, so the gain of the
+bound (same engine, other bound) and of the engine (same bound, other engine) can be read apart; a
+float64 check on a small scene confirms that all variants compute the same volumes and gradients.
 
 Every measurement runs in a fresh subprocess (peak RSS on CPU, ``max_memory_allocated`` on CUDA).
 Also printed: cost against the number of Gaussians (should grow linearly) and the peak memory of
@@ -23,6 +24,11 @@ Also printed: cost against the number of Gaussians (should grow linearly) and th
     python tools/benchmark_splat.py --quick          # small sizes, ~1 min on 2 CPU cores
     python tools/benchmark_splat.py                  # paper sizes (C = 256)
     python tools/benchmark_splat.py --device cuda --channels 128
+    python tools/benchmark_splat.py --s2go           # S2GO size: 9000 Gaussians, 640k voxels, C = 18
+
+``--s2go`` times only the splat (forward + backward, median of repeated runs after a warm-up that
+compiles the Triton kernels) at the size the issue sets a target for: 9000 Gaussians (fine-stream
+scales), the 200 x 200 x 16 grid (640k voxels) and 18 channels; target <= 1 ms on an H100.
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ import torch
 from lags.ops import gaussian_splat, sliding_window_attention
 from lags.ops.cpu_kernels import load_splat_kernel
 from lags.ops.gaussian_splat import cube_footprint, gaussian_precision, splat_with_footprints, tight_footprint
+from lags.ops.triton import triton_available
 
 GRID_MIN = (-40.0, -40.0, -1.0)
 VOXEL = 0.4
@@ -47,6 +54,18 @@ GRID_SHAPE = (200, 200, 16)
 CUTOFF = 3.0
 FINE_SCALES = (0.1, 1.5)
 COARSE_SCALES = (1.0, 3.0)
+#: The S2GO size of the issue's speed target: Gaussians, channels (grid: GRID_SHAPE, 640k voxels).
+S2GO_GAUSSIANS = 9000
+S2GO_CHANNELS = 18
+S2GO_TARGET_MS = 1.0
+ENGINE_LABELS = {'torch': 'chunked PyTorch', 'cpp': 'fused CPU', 'triton': 'Triton'}
+
+
+def device_engines(device):
+    """The engines to measure on a device: (torch, cpp) on CPU, (torch, triton) on CUDA."""
+    if device == 'cpu':
+        return ('torch', 'cpp')
+    return ('torch', 'triton') if triton_available() else ('torch',)
 
 
 def make_scene(num_fine, num_coarse, channels, device, seed=0):
@@ -104,7 +123,7 @@ def agreement(device, fine=96, coarse=8, channels=5):
     q within ~1e-5 of cutoff**2 may fall on either side), so float32 variants differ by design.
     """
     inputs = [t.detach().double() for t in make_scene(fine, coarse, channels, device, seed=1)]
-    engines = ('torch', 'cpp') if device == 'cpu' else ('torch',)
+    engines = device_engines(device)
     outputs = []
     for fn in (gaussian_splat, cube_bounded_splat):
         for engine in engines:
@@ -149,6 +168,11 @@ def worker(args):
         def splat():
             return fn(*inputs, GRID_MIN, (VOXEL,) * 3, GRID_SHAPE, CUTOFF, backend=args.backend)
 
+        if device.startswith('cuda'):  # compile the Triton kernels / warm the allocator off the clock
+            occ, feat = splat()
+            (occ.sum() + feat.sum()).backward()
+            _sync(device)
+
     else:  # window attention: 'wsa' or 'dense'
         gen = torch.Generator().manual_seed(0)
         shape = (1, args.heads, args.length, args.head_dim)
@@ -160,13 +184,21 @@ def worker(args):
         base = _rss_kib('VmRSS:')
     t0 = time.perf_counter()
     if args.worker in ('ours', 'cube'):
-        occ, feat = splat()
-        _sync(device)
-        t1 = time.perf_counter()
-        (occ.sum() + feat.sum()).backward()
-        _sync(device)
-        t2 = time.perf_counter()
-        out.update(forward_s=t1 - t0, backward_s=t2 - t1, occupied=float((occ > 0).float().mean()))
+        forward, backward = [], []
+        for _ in range(max(1, args.repeats)):  # the median of the repeats is reported
+            t0 = time.perf_counter()
+            occ, feat = splat()
+            _sync(device)
+            t1 = time.perf_counter()
+            (occ.sum() + feat.sum()).backward()
+            _sync(device)
+            forward.append(t1 - t0)
+            backward.append(time.perf_counter() - t1)
+        out.update(
+            forward_s=sorted(forward)[len(forward) // 2],
+            backward_s=sorted(backward)[len(backward) // 2],
+            occupied=float((occ > 0).float().mean()),
+        )
     else:
         if args.worker == 'wsa':
             o = sliding_window_attention(q, k, v, args.window)
@@ -185,6 +217,26 @@ def worker(args):
 
 
 # ------------------------------------------------------------------ driver side
+def s2go(args):
+    """The splat alone at the S2GO size, every engine of the device, in fresh processes."""
+    args.channels = S2GO_CHANNELS
+    print(
+        f'S2GO size on {args.device}: {S2GO_GAUSSIANS} Gaussians (scales {FINE_SCALES} m), grid {GRID_SHAPE} '
+        f'({math.prod(GRID_SHAPE)} voxels), C = {S2GO_CHANNELS}, median of {args.repeats} runs'
+    )
+    print(f'{"engine":<18}{"forward ms":>12}{"backward ms":>13}{"total ms":>10}{"peak MiB":>10}')
+    for engine in device_engines(args.device):
+        r = run_worker(
+            args, worker='ours', backend=engine, fine=S2GO_GAUSSIANS, coarse=0, repeats=args.repeats
+        )
+        if 'error' in r:
+            print(f'{ENGINE_LABELS[engine]:<18} failed: {r["error"]}')
+            continue
+        fwd, bwd = 1e3 * r['forward_s'], 1e3 * r['backward_s']
+        print(f'{ENGINE_LABELS[engine]:<18}{fwd:>12.3f}{bwd:>13.3f}{fwd + bwd:>10.3f}{r["peak_mib"]:>10.0f}')
+    print(f'target: <= {S2GO_TARGET_MS:g} ms forward + backward on an H100 (Triton engine)')
+
+
 def linear_fit(points):
     """Least-squares ``t = fixed + slope * n`` over (n, t) points; also the largest relative residual."""
     n = torch.tensor([p[0] for p in points], dtype=torch.float64)
@@ -226,6 +278,13 @@ def main(argv=None):
     parser.add_argument('--threads', type=int, default=0, help='torch intra-op threads (0: torch default)')
     parser.add_argument('--skip-scaling', action='store_true')
     parser.add_argument('--skip-wsa', action='store_true')
+    parser.add_argument(
+        '--s2go', action='store_true',
+        help=f'only the splat, S2GO size ({S2GO_GAUSSIANS} Gaussians, 640k voxels, C = {S2GO_CHANNELS})',
+    )  # fmt: skip
+    parser.add_argument(
+        '--repeats', type=int, default=0, help='timed runs per measurement (0: 20 on CUDA, 1 on CPU)'
+    )
     # worker-only arguments
     parser.add_argument('--worker', help=argparse.SUPPRESS)
     parser.add_argument('--fine', type=int, default=8192, help=argparse.SUPPRESS)
@@ -238,8 +297,13 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if not args.repeats:
+        args.repeats = 20 if args.device.startswith('cuda') else 1
     if args.worker:
         worker(args)
+        return
+    if args.s2go:
+        s2go(args)
         return
     if args.quick:
         args.channels = min(args.channels, 32)
@@ -249,7 +313,7 @@ def main(argv=None):
     # 1. ours vs cube-bounded, same scene; every variant in its own process.
     scene = make_scene(fine, coarse, 1, 'cpu')
     pairs = {kind: box_voxels(scene, kind) for kind in ('ours', 'cube')}
-    engines = ('torch', 'cpp') if args.device == 'cpu' else ('torch',)
+    engines = device_engines(args.device)
     variants = [(kind, engine) for kind in ('cube', 'ours') for engine in engines]
     res = {v: run_worker(args, worker=v[0], backend=v[1], fine=fine, coarse=coarse) for v in variants}
     print(f'\n{fine} fine + {coarse} coarse Gaussians, forward + backward')
@@ -262,7 +326,7 @@ def main(argv=None):
     for kind, engine in variants:
         r = res[(kind, engine)]
         name = 'cube (GF-2 bound)' if kind == 'cube' else 'tight box (ours)'
-        label = 'chunked PyTorch' if engine == 'torch' else 'fused CPU'
+        label = ENGINE_LABELS[engine]
         if 'error' in r:
             print(f'{name:<20}{label:<16} failed: {r["error"]}')
             continue
@@ -271,7 +335,7 @@ def main(argv=None):
             f'{name:<20}{label:<16}{pairs[kind] / 1e6:>15.2f}{r["forward_s"]:>11.2f}{r["backward_s"]:>12.2f}'
             f'{total:>9.2f}{t_base / total:>12.2f}x{r["peak_mib"]:>10.0f}'
         )
-    default = ('ours', 'cpp' if args.device == 'cpu' else 'torch')
+    default = ('ours', engines[-1])  # what backend='auto' runs on the device
     if 'error' not in res[default] and math.isfinite(t_base):
         t_ours = res[default]['forward_s'] + res[default]['backward_s']
         fewer = pairs['cube'] / pairs['ours']

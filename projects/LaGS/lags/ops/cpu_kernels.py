@@ -5,7 +5,8 @@ them with ``torch.utils.cpp_extension.load`` at first use (cached under ``TORCH_
 default ``~/.cache/torch_extensions``, keyed by the source, its location and the CPU's instruction
 set) keeps ``pip install`` free of a compile step, and ``make env`` builds them once up front. Where no
 compiler is available the ops fall back to their pure-PyTorch paths (``LAGS_SPLAT_BACKEND``
-selects: ``auto`` (default), ``cpp`` (build must succeed) or ``torch``).
+selects: ``auto`` (default), ``cpp`` (build must succeed), ``torch`` or ``triton``, the GPU engine of
+``lags/ops/triton``, which ``auto`` picks for CUDA tensors).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import warnings
 from types import ModuleType
 
 BACKEND_ENV = 'LAGS_SPLAT_BACKEND'
-BACKENDS = ('auto', 'cpp', 'torch')
+BACKENDS = ('auto', 'cpp', 'torch', 'triton')
 _SOURCE = osp.join(osp.dirname(osp.abspath(__file__)), 'csrc', 'gaussian_splat_cpu.cpp')
 
 _lock = threading.Lock()

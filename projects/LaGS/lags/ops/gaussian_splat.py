@@ -22,9 +22,11 @@ splat; mmcv and mmdet3d have none. Cost and memory follow the Gaussians' footpri
 bounded by its own tight axis-aligned box (half-extent ``cutoff * sqrt(Sigma_aa)`` along axis ``a``,
 the exact bounding box of its cutoff ellipsoid) whose columns are walked with the z-interval inside
 the ellipsoid solved in closed form (no Gaussians x voxels tensor, no pair x C tensor). Two engines
-compute the same sums: the chunked pure-PyTorch path here (runs everywhere; a chunk's pairs as
+compute the same sums on CPU: the chunked pure-PyTorch path here (runs everywhere; a chunk's pairs as
 tensors, C-wide work as CSR sparse products, an explicit backward that recomputes the pairs) and the
-fused CPU kernel of ``csrc/gaussian_splat_cpu.cpp`` (default for CPU tensors, see cpu_kernels.py).
+fused CPU kernel of ``csrc/gaussian_splat_cpu.cpp`` (default for CPU tensors, see cpu_kernels.py);
+a third, the Triton kernels of ``lags/ops/triton`` (default for CUDA tensors), walks voxel bricks
+against the Gaussians whose boxes touch them.
 Geometry runs in float32 (float64 if any input is float64), also under autocast.
 """
 
@@ -39,6 +41,7 @@ from types import ModuleType
 import torch
 from torch import Tensor
 
+from . import triton as triton_engine
 from .cpu_kernels import load_splat_kernel, resolve_backend
 from .serialize import MAX_DEPTH, serialize
 
@@ -657,9 +660,11 @@ def gaussian_splat(
         voxel_size: (3,) metres.
         grid_shape: (X, Y, Z) voxels per axis.
         cutoff: Mahalanobis radius beyond which a Gaussian does not contribute (3 = 3 sigma).
-        backend: ``'auto'`` (the fused CPU kernel for CPU tensors where it builds, else the
-            chunked PyTorch path), ``'cpp'`` (the fused kernel, error if unavailable) or
-            ``'torch'``; None reads the ``LAGS_SPLAT_BACKEND`` environment variable (default auto).
+        backend: ``'auto'`` (for CPU tensors the fused CPU kernel where it builds, else the
+            chunked PyTorch path; for CUDA tensors the Triton engine where ``triton`` imports, else
+            the chunked PyTorch path), ``'cpp'`` (the fused CPU kernel, error if unavailable),
+            ``'triton'`` (CUDA tensors, or CPU tensors under ``TRITON_INTERPRET=1``) or ``'torch'``;
+            None reads the ``LAGS_SPLAT_BACKEND`` environment variable (default auto).
 
     Returns:
         occ (B, X, Y, Z) in [0, 1] and feat (B, C, X, Y, Z); float64 if any input is float64,
@@ -683,7 +688,9 @@ def gaussian_splat(
     if not (voxel_size_t > 0).all():
         raise ValueError(f'gaussian_splat: voxel_size must be > 0, got {voxel_size!r}')
     with torch.autocast(device_type=device.type, enabled=False):
-        means, scales, rotations, opacities, features = (t.to(dtype) for t in inputs)
+        # features keep their dtype here: the Triton engine reads bf16 / fp16 as is (float32 sums);
+        # splat_with_footprints casts them for the other engines.
+        means, scales, rotations, opacities = (t.to(dtype) for t in inputs[:4])
         precision, cov_diag = gaussian_precision(scales, rotations)
         weight_scale = opacities / scales.prod(-1)  # det(Sigma)^(1/2) = s_x s_y s_z
         with torch.no_grad():
@@ -692,6 +699,32 @@ def gaussian_splat(
             means, precision, weight_scale, features, lo, size, grid_min_t, voxel_size_t, grid_shape, cutoff,
             backend=backend,
         )  # fmt: skip
+
+
+def _engine(backend: str, device: torch.device) -> str:
+    """The engine for a resolved ``backend`` value and the tensors' device.
+
+    ``auto`` on a non-CPU device is the Triton engine where ``triton`` imports, else the chunked
+    PyTorch path (after one warning per process). ``triton`` on CPU tensors needs Triton's
+    interpreter (``TRITON_INTERPRET=1``, the way its kernels are tested without a GPU).
+    """
+    if backend == 'auto' and device.type != 'cpu':
+        if triton_engine.triton_available():
+            return 'triton'
+        triton_engine.warn_unavailable_once()
+        return 'torch'
+    if backend == 'triton':
+        if device.type == 'cpu' and not triton_engine.interpreter_enabled():
+            raise ValueError(
+                "gaussian_splat: for CPU tensors the backend must be one of ('auto', 'cpp', 'torch'), got "
+                f"'triton' (the Triton engine runs CUDA tensors; CPU tensors only under "
+                f'{triton_engine.INTERPRET_ENV}=1, its interpreter)'
+            )
+        if not triton_engine.triton_available():
+            raise RuntimeError(
+                "gaussian_splat: backend 'triton' needs the triton package, which is not installed"
+            )
+    return backend
 
 
 def splat_with_footprints(
@@ -715,19 +748,29 @@ def splat_with_footprints(
 
     Args:
         means: (B, G, 3) metres. precision: (B, G, 3, 3) Sigma^-1 in m^-2.
-        weight_scale: (B, G) ``alpha / (s_x s_y s_z)`` in m^-3. features: (B, G, C).
+        weight_scale: (B, G) ``alpha / (s_x s_y s_z)`` in m^-3. features: (B, G, C), the dtype of
+            ``means`` or a lower-precision float (cast to it, except by the Triton engine, which
+            reads bf16 / fp16 as is and accumulates in the dtype of ``means``).
         lo, size: (B, G, 3) int64 footprint boxes (see :func:`tight_footprint`).
         grid_min, voxel_size: (3,) metres. grid_shape: (X, Y, Z). cutoff: Mahalanobis radius.
         box_scan: False (default): walk each box's (x, y) columns and solve the z-interval inside
             the cutoff ellipsoid in closed form. True: test every voxel of the box, as a box- or
             cube-bounded op does (same result, more work; ``tools/benchmark_splat.py`` measures it).
+            The Triton engine tests every voxel of each brick a box touches either way.
         backend: see :func:`gaussian_splat`.
 
     Returns:
         occ (B, X, Y, Z), feat (B, C, X, Y, Z).
     """
     bsz, num, channels = features.shape
-    backend = resolve_backend(backend)
+    backend = _engine(resolve_backend(backend), means.device)
+    if backend == 'triton':
+        if features.dtype not in (torch.float16, torch.bfloat16) or means.dtype != torch.float32:
+            features = features.to(means.dtype)
+        return triton_engine.splat_triton(
+            means, precision, weight_scale, features, lo, size, grid_min, voxel_size, grid_shape, cutoff
+        )
+    features = features.to(means.dtype)
     if backend == 'cpp' and means.device.type != 'cpu':
         raise ValueError(
             f"gaussian_splat: backend 'cpp' is the fused CPU kernel; got tensors on {means.device}"
@@ -738,8 +781,6 @@ def splat_with_footprints(
     plan = build_plan(
         means, lo, size, grid_min, voxel_size, grid_shape, float(cutoff), channels, box_scan, kernel
     )
-    # A fused CUDA/Triton kernel would be dispatched here (on means.is_cuda) behind the same autograd
-    # interface; the chunked sparse PyTorch path runs on every device.
     return _GaussianSplatFunction.apply(
         means.reshape(bsz * num, 3).contiguous(),
         precision.reshape(bsz * num, 3, 3).contiguous(),
