@@ -40,3 +40,43 @@ def run_cli(args: list[str], *, extra_pythonpath: list[str] = (), timeout: float
 
 
 PYTHON = sys.executable
+
+
+# --- devices: 'cpu' everywhere, 'cuda' where a GPU is present (marked `gpu`) ----------------------
+
+
+def cuda_available() -> bool:
+    """True where torch sees a CUDA device (``make test`` sets CUDA_VISIBLE_DEVICES=-1: False)."""
+    import torch
+
+    return torch.cuda.is_available()
+
+
+GPU_SKIP_REASON = 'needs CUDA (torch.cuda.is_available() is False)'
+
+
+def device_params(*, cpu: bool = True, cuda: bool = True) -> list:
+    """Values for ``@pytest.mark.parametrize('device', device_params())``, as mmcv's op tests do.
+
+    ``'cpu'`` runs everywhere; ``'cuda'`` carries the ``gpu`` marker (``pytest -m gpu`` selects it)
+    and is skipped where no GPU is visible.
+    """
+    params = [pytest.param('cpu', id='cpu')] if cpu else []
+    if cuda:
+        params.append(
+            pytest.param(
+                'cuda',
+                id='cuda',
+                marks=(pytest.mark.gpu, pytest.mark.skipif(not cuda_available(), reason=GPU_SKIP_REASON)),
+            )
+        )
+    return params
+
+
+def pytest_collection_modifyitems(config, items):
+    """Every test marked ``gpu`` (directly or through :func:`device_params`) skips without CUDA."""
+    gpu_items = [item for item in items if item.get_closest_marker('gpu') is not None]
+    if gpu_items and not cuda_available():
+        skip = pytest.mark.skip(reason=GPU_SKIP_REASON)
+        for item in gpu_items:
+            item.add_marker(skip)

@@ -14,7 +14,10 @@ probability, ``index_add_`` into the volume) and its own backward recomputes the
 of keeping them for autograd. bev_pool-style fused kernels (one CUDA thread block per voxel
 interval) fit behind the same call: ``LSS_POOL_IMPLS`` maps implementation names to functions of
 the signature of ``_pool_pytorch``; the view transformer picks one by name (``pool_impl``). Only
-``'pytorch'`` exists today; it runs on every device.
+``'pytorch'`` exists today; it runs on every device. On CUDA nothing is moved to the CPU (the
+plan is built on the points' device, the pooling runs where ``depth`` and ``context`` are), the
+gathers and ``index_add_`` are single kernels per chunk, and ``index_add_`` accumulates with
+atomics: float32 sums may differ in the last bits from run to run, float64 ones hardly.
 """
 
 from dataclasses import dataclass
