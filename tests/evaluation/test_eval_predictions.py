@@ -350,7 +350,7 @@ def test_official_files_are_returned_in_grid_order(tmp_path):
     sem = rng.integers(0, 18, (4, 3, 2)).astype(np.uint8)
     inst = rng.integers(0, 9, (4, 3, 2))
     path = tmp_path / 'official.npz'
-    _write_plain(path, sem.transpose(2, 1, 0), inst.transpose(2, 1, 0))
+    _write_plain(path, sem.transpose(2, 1, 0), np.where(inst == 0, -1, inst).transpose(2, 1, 0))
     for shape in ((4, 3, 2), None):
         loaded_sem, loaded_inst = load_prediction(path, shape, layout='official')
         np.testing.assert_array_equal(loaded_sem, sem)
@@ -358,6 +358,23 @@ def test_official_files_are_returned_in_grid_order(tmp_path):
         assert loaded_sem.flags.c_contiguous and loaded_sem.dtype == np.uint8
     with pytest.raises(TypeError, match='layout'):
         load_prediction(path, (4, 3, 2))  # the layout must be stated
+
+
+def test_an_official_file_without_minus_one_is_refused(tmp_path):
+    """0 = no instance in a file read as the release's layout would merge every empty voxel into one
+    object: refused, naming the file and the convention."""
+    sem = np.zeros((2, 3, 4), np.uint8)
+    inst = np.zeros((2, 3, 4), np.int64)
+    inst[0, 0, 0] = 5
+    path = tmp_path / 'zeros.npz'
+    _write_plain(path, sem, inst)
+    with pytest.raises(PredictionFileError, match=r'zeros\.npz: pano_inst has no -1 anywhere but 23 zeros'):
+        load_prediction(path, (4, 3, 2), layout='official')
+    # the same file with the release's -1 reads back with 0 = no instance
+    _write_plain(path, sem, np.where(inst == 0, -1, inst))
+    np.testing.assert_array_equal(
+        load_prediction(path, (4, 3, 2), layout='official')[1], inst.transpose(2, 1, 0)
+    )
 
 
 def test_stored_shape_per_layout():

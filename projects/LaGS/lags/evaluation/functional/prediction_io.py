@@ -138,7 +138,8 @@ def load_prediction(
         ValueError: an unknown ``layout``.
         PredictionFileError: naming the file, when it is missing, not a readable .npz, lacks a key,
             holds non-integer data, has a marker of another layout, or has the wrong shape (the
-            message gives the layout, the expected and the found shape).
+            message gives the layout, the expected and the found shape); an ``'official'`` file
+            with ids below -1, or with no -1 at all but zeros (0 used for "no instance").
     """
     axes = _layout_axes(layout)
     expected = None if shape is None else stored_shape(shape, layout)
@@ -188,6 +189,16 @@ def load_prediction(
             raise PredictionFileError(
                 f'prediction file {path}: {PRED_INST_KEY} holds ids {np.unique(inst[bad])[:5].tolist()} '
                 f'below {OFFICIAL_NO_INSTANCE} (the release marks no instance with -1)'
+            )
+        if inst.size and not (inst == OFFICIAL_NO_INSTANCE).any() and (inst == 0).any():
+            # Every real frame has voxels without an instance (free, stuff): a file without a single
+            # -1 but with 0s used 0 for "no instance", which read as the release's ids would turn all
+            # of those voxels into one object.
+            raise PredictionFileError(
+                f'prediction file {path}: {PRED_INST_KEY} has no {OFFICIAL_NO_INSTANCE} anywhere but '
+                f'{int((inst == 0).sum())} zeros: the release marks no instance with '
+                f'{OFFICIAL_NO_INSTANCE}, so this file looks written with 0 = no instance (layout '
+                "'ours' without its marker?)"
             )
         arrays[1] = np.where(inst == OFFICIAL_NO_INSTANCE, 0, inst)
     to_grid = [axes.index(axis) for axis in GRID_AXES]  # stored axis of each grid axis
