@@ -5,7 +5,7 @@ DATA_DIR ?= data/synthetic
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
 
-.PHONY: env test lint format data demo clean help
+.PHONY: env test lint format data demo clean help device-bundle device-check
 
 help:
 	@echo "make env     build / update the pinned environment in $(VENV) (idempotent)"
@@ -14,6 +14,8 @@ help:
 	@echo "make format  ruff format + ruff check --fix"
 	@echo "make data    write the small synthetic world to $(DATA_DIR) (seeded, ~15 s)"
 	@echo "make demo    env + data + stage-1 and stage-2 training + tests of LaGS and Per-Frame, on CPU"
+	@echo "make device-bundle  wheels a bare GPU box lacks, into .device_bundle/ (needs the package index)"
+	@echo "make device-check OUT=DIR  the GPU check on such a box (tools/device_check.sh, ~9 min)"
 
 env:
 	@VENV=$(VENV) bash tools/setup_env.sh
@@ -38,6 +40,12 @@ data: env
 
 demo: env
 	@DATA_DIR=$(DATA_DIR) PYTHON=$(PY) bash tools/demo.sh
+
+device-bundle:
+	BUNDLE_LEAN=$${BUNDLE_LEAN-1} bash tools/prepare_device_bundle.sh $${BUNDLE_DIR:-.device_bundle}
+
+device-check:
+	bash tools/device_check.sh $${OUT:?set OUT=folder} $${BUNDLE_DIR:-.device_bundle}
 
 clean:
 	rm -rf build dist projects/LaGS/lags/.mim projects/LaGS/*.egg-info .pytest_cache work_dirs

@@ -19,6 +19,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+#: Dtypes whose CUDA attention runs through flex_attention.
+FLEX_DTYPES = (torch.float16, torch.bfloat16, torch.float32)
+
 
 def _band_mask(length: int, padded: int, block: int, half: int, span: int, device) -> Tensor:
     """(num_blocks, 1, block, span) bool: True where query may attend to key."""
@@ -93,6 +96,12 @@ def sliding_window_attention(
     bsz, heads, length, dim = q.shape
     if length == 0 or heads == 0:  # nothing to attend (the blocked views below need L, H >= 1)
         return q.new_zeros(q.shape)
+    if q.is_cuda and q.dtype in FLEX_DTYPES:
+        # On CUDA the band goes through PyTorch's flex_attention with a block mask (fused, no masked
+        # spans materialised); block_size is this function's query blocking and does not apply.
+        from .flex_window_attention import flex_window_attention
+
+        return flex_window_attention(q, k, v, window)
     half = window // 2
     block = min(block_size or window, length)
     num_blocks = math.ceil(length / block)

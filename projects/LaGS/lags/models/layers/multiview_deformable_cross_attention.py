@@ -6,10 +6,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from mmcv.ops.multi_scale_deform_attn import multi_scale_deformable_attn_pytorch
 from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor, nn
+
+from ...ops.msda import multi_scale_deformable_attn
 
 
 def project_keypoints(
@@ -56,7 +57,8 @@ class LaGSMultiViewDeformableCrossAttention(BaseModule):
     to the reference point in [-1, 1]); the weights are softmax-normalised over levels x points.
     The values are ``value_proj`` (a shared 1x1 conv) of each camera's map, split head-major into
     ``num_heads`` groups, sampled bilinearly with zero padding (``align_corners=False``, via mmcv's
-    :func:`multi_scale_deformable_attn_pytorch`). A query no camera sees gets ``output_proj(0)``.
+    :func:`lags.ops.msda.multi_scale_deformable_attn`: mmcv's CUDA kernel where built, its PyTorch path
+    otherwise). A query no camera sees gets ``output_proj(0)``.
 
     Args:
         embed_dims (int): C.
@@ -144,7 +146,7 @@ class LaGSMultiViewDeformableCrossAttention(BaseModule):
         loc = ref01[:, :, None, None, None, :] + (offsets / (2 * wh)[:, None, :]).repeat_interleave(
             cams, dim=0
         )
-        sampled = multi_scale_deformable_attn_pytorch(
+        sampled = multi_scale_deformable_attn(
             value, spatial_shapes, loc, weights.repeat_interleave(cams, dim=0)
         )  # (B N, P, C)
         valid = ref_valid.to(query.dtype)

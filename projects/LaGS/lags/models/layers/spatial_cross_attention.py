@@ -8,6 +8,8 @@ from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor
 
+from ...ops.msda import install_msda_fallback
+
 
 def project_to_cameras(
     points: Tensor, lidar2img: Tensor, img_shape: Sequence[int], eps: float = 1e-5
@@ -93,6 +95,7 @@ class LaGSSpatialCrossAttention(BaseModule):
     ) -> None:
         super().__init__(init_cfg=init_cfg)
         self.num_levels = num_levels
+        install_msda_fallback()  # CUDA tensors without mmcv's CUDA ops: its PyTorch path, one warning
         self.attn = MultiScaleDeformableAttention(
             embed_dims=embed_dims,
             num_heads=num_heads,
