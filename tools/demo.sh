@@ -36,9 +36,14 @@ for name in lags perframe; do
     > "$OUT/logs/test_$name.log" 2>&1 || { tail -n 40 "$OUT/logs/test_$name.log"; exit 1; }
 done
 step "5/7 Table I analogue: association baselines on the shared single-frame (stage-1) model"
+# CTVIS first trains its association head on clips, the stage-1 model frozen (still the shared one).
+CTVIS_TRAIN=configs/baselines/ctvis_lags-smoke_r18_synthetic-train.py
+"$PY" tools/train.py "$CTVIS_TRAIN" --work-dir "$OUT/ctvis_head" --device cpu --cfg-options "load_from=$OUT/stage1/epoch_36.pth" "train_dataloader.dataset.data_root=$DATA/" "val_dataloader.dataset.data_root=$DATA/" "train_cfg.val_interval=100" > "$OUT/logs/ctvis_head.log" 2>&1 || { tail -n 40 "$OUT/logs/ctvis_head.log"; exit 1; }
 BASELINES="perframe minvis ctvis lca ab3dmot"
 for name in $BASELINES; do
-  "$PY" tools/test.py "configs/baselines/${name}_lags-smoke_r18_synthetic.py" "$OUT/stage1/epoch_36.pth" \
+  cfg="configs/baselines/${name}_lags-smoke_r18_synthetic.py"; ckpt="$OUT/stage1/epoch_36.pth"
+  [ "$name" = ctvis ] && { cfg=$CTVIS_TRAIN; ckpt="$OUT/ctvis_head/epoch_2.pth"; }
+  "$PY" tools/test.py "$cfg" "$ckpt" \
     --work-dir "$OUT/test_s1_$name" --device cpu --out-metrics "$OUT/metrics_s1_$name.json" \
     --cfg-options "test_dataloader.dataset.data_root=$DATA/" \
     > "$OUT/logs/test_s1_$name.log" 2>&1 || { tail -n 40 "$OUT/logs/test_s1_$name.log"; exit 1; }

@@ -63,6 +63,7 @@ class _ClipStub:
     """Two frames of two queries; query q of frame t is assigned GT id ``ASSIGNED[t][q]``."""
 
     ASSIGNED = [[1, 2], [2, -1]]
+    single_frame_frozen = False  # the single-frame losses are trained (and reported) too
 
     def __init__(self):
         from lags.models.losses.ctvis_contrastive_loss import CTVISContrastiveLoss

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -19,6 +20,16 @@ from ..trackers.associators import LaGSAssociator, instances_from_panoptic, rela
 from ..trackers.pf_track_refiner_loss import grid_pose
 from ..trackers.track_instances import LaGSTrackInstances
 from ..utils import inject_shared
+
+#: The modules of the single-frame model (what ``frozen`` must list to train only tracking parts).
+SINGLE_FRAME_MODULES = (
+    'img_backbone',
+    'img_neck',
+    'view_transformer',
+    'voxel_backbone',
+    'encoder',
+    'decoder',
+)
 
 
 def _meta(sample: Det3DDataSample, key: str, index: int = 0):
@@ -113,6 +124,10 @@ class LaGS(Base3DDetector):
             the decoded queries themselves (MinVIS).
         assoc_loss: contrastive loss of ``assoc_head`` on clips (``CTVISContrastiveLoss``); set, clip
             training trains the single-frame model and the head (no track queries).
+        frozen: names of top-level modules (e.g. ``'encoder'``) that training leaves as they are: their
+            parameters get no gradient and they stay in eval mode (BatchNorm statistics and dropout
+            fixed). With every single-frame stage frozen, CTVIS clip training trains only the
+            association head on a shared single-frame model (the Table-I setting).
         data_preprocessor: ``Det3DDataPreprocessor`` (frames) or ``LaGSClipDataPreprocessor`` (clips).
     """
 
@@ -132,6 +147,7 @@ class LaGS(Base3DDetector):
         refiner_loss: dict | None = None,
         assoc_head: dict | None = None,
         assoc_loss: dict | None = None,
+        frozen: Sequence[str] = (),
         data_preprocessor: dict | None = None,
         train_cfg: dict | None = None,
         test_cfg: dict | None = None,
@@ -182,6 +198,27 @@ class LaGS(Base3DDetector):
             raise ValueError('LaGS: assoc_head and assoc_loss go together (CTVIS), set both or neither')
         self.train_cfg = train_cfg
         self.test_cfg = test_cfg
+        self.frozen = tuple(frozen)
+        for name in self.frozen:
+            module = getattr(self, name, None)
+            if not isinstance(module, torch.nn.Module):
+                raise ValueError(
+                    f'LaGS: frozen names {name!r}, which is not a module of this model (its modules: '
+                    f'{[n for n, _ in self.named_children()]})'
+                )
+            module.requires_grad_(False)
+
+    def train(self, mode: bool = True) -> LaGS:
+        """As ``nn.Module.train``, but the ``frozen`` modules stay in eval mode."""
+        super().train(mode)
+        for name in self.frozen:
+            getattr(self, name).eval()
+        return self
+
+    @property
+    def single_frame_frozen(self) -> bool:
+        """Whether every stage of the single-frame model is frozen (only the tracking parts train)."""
+        return set(SINGLE_FRAME_MODULES) <= set(self.frozen)
 
     def _check_encoder_decoder(self) -> None:
         """The decoder cross-attends to coarse Gaussians iff the encoder provides them."""
@@ -457,13 +494,17 @@ class LaGS(Base3DDetector):
             raise ValueError('clip inputs (B, T, N, 3, H, W) need data_samples as B lists of T samples')
         bsz, num_frames = imgs.shape[:2]
         totals: dict[str, Tensor] = {}
+        frozen = self.single_frame_frozen
         for b in range(bsz):
             embeds, gt_ids = [], []
             for t, sample in enumerate(clips[b]):
-                out = self._forward_frame(imgs[b, t : t + 1], [sample])
-                losses, assigned_ids = self._frame_losses(out, imgs[b, t : t + 1], [sample])
-                for key, value in losses.items():
-                    totals[key] = totals.get(key, 0.0) + value / (bsz * num_frames)
+                # A frozen single-frame model only decodes and matches (its losses train nothing).
+                with torch.no_grad() if frozen else contextlib.nullcontext():
+                    out = self._forward_frame(imgs[b, t : t + 1], [sample])
+                    losses, assigned_ids = self._frame_losses(out, imgs[b, t : t + 1], [sample])
+                if not frozen:
+                    for key, value in losses.items():
+                        totals[key] = totals.get(key, 0.0) + value / (bsz * num_frames)
                 ids = assigned_ids[0].to(imgs.device)
                 matched = ids != NO_GT
                 embeds.append(self.assoc_head(out.decoder['inst_queries'][0][matched]))
