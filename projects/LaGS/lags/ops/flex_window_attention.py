@@ -23,6 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .sliding_window_attention import check_band_attention_inputs
+
 __all__ = ['band_mask_mod', 'flex_window_attention', 'window_block_mask']
 
 DEFAULT_BLOCK_SIZE = 128  # flex_attention's own default tile (queries and keys per tile)
@@ -64,35 +66,6 @@ def _compiled_flex_attention():
     return torch.compile(flex_attention, dynamic=False)
 
 
-def _check_inputs(q: Tensor, k: Tensor, v: Tensor, window: int, block_size: int | None) -> None:
-    for name, t in (('q', q), ('k', k), ('v', v)):
-        if not isinstance(t, Tensor) or t.dim() != 4:
-            shape = tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
-            raise ValueError(f'flex_window_attention: {name} must be a (B, H, L, D) tensor, got {shape}')
-    if k.shape != q.shape or v.shape != q.shape:
-        raise ValueError(
-            'flex_window_attention: q, k and v must have the same (B, H, L, D) shape, got '
-            f'{tuple(q.shape)}, {tuple(k.shape)}, {tuple(v.shape)}'
-        )
-    dtypes = (q.dtype, k.dtype, v.dtype)
-    if not all(d.is_floating_point for d in dtypes) or len(set(dtypes)) != 1:
-        raise TypeError(
-            'flex_window_attention: q, k and v must be floating-point tensors of one dtype, got '
-            f'{q.dtype}, {k.dtype}, {v.dtype}'
-        )
-    if q.shape[-1] == 0:
-        raise ValueError(
-            'flex_window_attention: the feature dim D of q, k, v (B, H, L, D) must be >= 1 (the '
-            f'scores are scaled by D**-0.5), got shape {tuple(q.shape)}'
-        )
-    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
-        raise ValueError(f'flex_window_attention: window must be a positive int, got {window!r}')
-    if block_size is not None and (
-        isinstance(block_size, bool) or not isinstance(block_size, int) or block_size < 1
-    ):
-        raise ValueError(f'flex_window_attention: block_size must be a positive int, got {block_size!r}')
-
-
 def flex_window_attention(
     q: Tensor, k: Tensor, v: Tensor, window: int, *, block_size: int | None = None
 ) -> Tensor:
@@ -113,7 +86,7 @@ def flex_window_attention(
         ValueError / TypeError: as :func:`lags.ops.sliding_window_attention` (the message names
             the shapes, dtypes or value).
     """
-    _check_inputs(q, k, v, window, block_size)
+    check_band_attention_inputs('flex_window_attention', q, k, v, window, block_size)
     bsz, heads, length, dim = q.shape
     if length == 0 or heads == 0 or bsz == 0:
         return q.new_zeros(q.shape)

@@ -45,6 +45,39 @@ def _spans(x: Tensor, half: int, padded: int, block: int, span: int) -> Tensor:
     return windows.permute(0, 2, 1, 4, 3).reshape(-1, heads, span, dim)
 
 
+def check_band_attention_inputs(
+    op: str, q: Tensor, k: Tensor, v: Tensor, window: int, block_size: int | None
+) -> None:
+    """The input checks of the band attentions (``sliding_window_attention``, ``flex_window_attention``):
+    raises the errors their docstrings list, each message prefixed with ``op``."""
+    for name, t in (('q', q), ('k', k), ('v', v)):
+        if not isinstance(t, Tensor) or t.dim() != 4:
+            shape = tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
+            raise ValueError(f'{op}: {name} must be a (B, H, L, D) tensor, got {shape}')
+    if k.shape != q.shape or v.shape != q.shape:
+        raise ValueError(
+            f'{op}: q, k and v must have the same (B, H, L, D) shape, got '
+            f'{tuple(q.shape)}, {tuple(k.shape)}, {tuple(v.shape)}'
+        )
+    dtypes = (q.dtype, k.dtype, v.dtype)
+    if not all(d.is_floating_point for d in dtypes) or len(set(dtypes)) != 1:
+        raise TypeError(
+            f'{op}: q, k and v must be floating-point tensors of one dtype, got '
+            f'{q.dtype}, {k.dtype}, {v.dtype}'
+        )
+    if q.shape[-1] == 0:
+        raise ValueError(
+            f'{op}: the feature dim D of q, k, v (B, H, L, D) must be >= 1 (the '
+            f'scores are scaled by D**-0.5), got shape {tuple(q.shape)}'
+        )
+    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+        raise ValueError(f'{op}: window must be a positive int, got {window!r}')
+    if block_size is not None and (
+        isinstance(block_size, bool) or not isinstance(block_size, int) or block_size < 1
+    ):
+        raise ValueError(f'{op}: block_size must be a positive int, got {block_size!r}')
+
+
 def sliding_window_attention(
     q: Tensor, k: Tensor, v: Tensor, window: int, *, block_size: int | None = None
 ) -> Tensor:
@@ -67,32 +100,7 @@ def sliding_window_attention(
             ``window`` / ``block_size`` (the message names the shapes or value).
         TypeError: q, k, v not floating point or of different dtypes (the message names them).
     """
-    for name, t in (('q', q), ('k', k), ('v', v)):
-        if not isinstance(t, Tensor) or t.dim() != 4:
-            shape = tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
-            raise ValueError(f'sliding_window_attention: {name} must be a (B, H, L, D) tensor, got {shape}')
-    if k.shape != q.shape or v.shape != q.shape:
-        raise ValueError(
-            'sliding_window_attention: q, k and v must have the same (B, H, L, D) shape, got '
-            f'{tuple(q.shape)}, {tuple(k.shape)}, {tuple(v.shape)}'
-        )
-    dtypes = (q.dtype, k.dtype, v.dtype)
-    if not all(d.is_floating_point for d in dtypes) or len(set(dtypes)) != 1:
-        raise TypeError(
-            'sliding_window_attention: q, k and v must be floating-point tensors of one dtype, got '
-            f'{q.dtype}, {k.dtype}, {v.dtype}'
-        )
-    if q.shape[-1] == 0:
-        raise ValueError(
-            'sliding_window_attention: the feature dim D of q, k, v (B, H, L, D) must be >= 1 (the '
-            f'scores are scaled by D**-0.5), got shape {tuple(q.shape)}'
-        )
-    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
-        raise ValueError(f'sliding_window_attention: window must be a positive int, got {window!r}')
-    if block_size is not None and (
-        isinstance(block_size, bool) or not isinstance(block_size, int) or block_size < 1
-    ):
-        raise ValueError(f'sliding_window_attention: block_size must be a positive int, got {block_size!r}')
+    check_band_attention_inputs('sliding_window_attention', q, k, v, window, block_size)
     bsz, heads, length, dim = q.shape
     if length == 0 or heads == 0:  # nothing to attend (the blocked views below need L, H >= 1)
         return q.new_zeros(q.shape)
