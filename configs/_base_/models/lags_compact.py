@@ -128,3 +128,10 @@ model = dict(
     # Stage 18: the inference merge; its classes come from the decoder.
     panoptic_fusion_head=dict(type='LaGSPanopticFusionHead', score_thr=0.2, mask_thr=0.5, stuff_mask_thr=0.5),
 )
+
+# Test-time Gaussian sampling from fixed seeds (VoxelToGaussianSampler.test_seed): the baselines of
+# Table I (configs/baselines/) share one single-frame model, and with this their single-frame outputs
+# are equal in every column whatever else drew from the global generator (CTVIS builds a head).
+seeded_test_sampling = dict(
+    streams=dict(fine=dict(sampler=dict(test_seed=0)), coarse=dict(sampler=dict(test_seed=1)))
+)

@@ -211,3 +211,10 @@ fine_only_encoder = dict(
     keypoint_feats='query',
     keypoint_coords='means',
 )
+
+# Test-time Gaussian sampling from fixed seeds (VoxelToGaussianSampler.test_seed): the baselines of
+# Table I (configs/baselines/) share one single-frame model, and with this their single-frame outputs
+# are equal in every column whatever else drew from the global generator (CTVIS builds a head).
+seeded_test_sampling = dict(
+    streams=dict(fine=dict(sampler=dict(test_seed=0)), coarse=dict(sampler=dict(test_seed=1)))
+)
