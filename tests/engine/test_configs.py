@@ -242,6 +242,17 @@ def _stage1_ancestor(path: str) -> str | None:
     return None
 
 
+def _without_test_seeds(encoder: dict) -> dict:
+    encoder = copy.deepcopy(dict(encoder))
+    for stream in dict(encoder.get('streams') or {}).values():
+        sampler = stream.get('sampler')
+        if isinstance(sampler, dict):
+            sampler.pop('test_seed', None)
+            if not sampler:
+                stream.pop('sampler')
+    return encoder
+
+
 def _without_learned_query_feats(decoder: dict) -> dict:
     decoder = copy.deepcopy(dict(decoder))
     decoder['released_head'] = {
@@ -271,6 +282,9 @@ def test_stage2_loads_its_own_stage1_checkpoint(path):
         if key == 'data_preprocessor':
             value = {k: v for k, v in value.items() if k != 'type'}
             got = {k: v for k, v in cfg.model[key].items() if k != 'type'}
+        elif key == 'encoder':
+            # the test-time sampling seed (a baseline's seeded_test_sampling) holds no weight
+            value, got = (_without_test_seeds(d) for d in (value, cfg.model.get(key)))
         elif key == 'decoder' and value.get('released_head') is not None:
             value, got = (_without_learned_query_feats(d) for d in (value, cfg.model.get(key)))
             if cfg.model.decoder.released_head.get('learned_query_feats'):
