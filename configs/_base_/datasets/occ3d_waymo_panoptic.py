@@ -18,9 +18,10 @@ grid_frame = 'lidar'
 load_points = dict(
     type='LoadPointsFromFile', coord_type='LIDAR', load_dim=6, use_dim=5, backend_args=backend_args
 )
-# TODO(release): the release's loader stretches the 1920 x 886 side images to 1920 x 1280 (bilinear,
-# antialiased; cam2img rows scaled alike) before the crop; LaGSLoadMultiViewImages zero-pads them at
-# the bottom instead, so the bottom-aligned crop of a side camera differs from the release's.
+# Known difference from the release (docs/parity.md): its loader stretches the 1920 x 886 side
+# images to 1920 x 1280 (bilinear, antialiased; cam2img rows scaled alike) before the crop;
+# LaGSLoadMultiViewImages zero-pads them at the bottom instead, so the bottom-aligned crop of a side
+# camera differs from the release's.
 load_images = dict(
     type='LaGSLoadMultiViewImages',
     camera_names=camera_names,
