@@ -240,3 +240,33 @@ def test_mixed_camera_sizes_are_rejected_or_padded_without_moving_pixels(tmp_pat
     np.testing.assert_array_equal(out['img'][1, :8], small)  # pixels stay where they were
     assert not out['img'][1, 8:].any()
     np.testing.assert_array_equal(out['img'][0], big)
+
+
+def test_load_images_resize_to_stretches_and_scales_the_intrinsics(tmp_path):
+    """The release's Waymo loader: side images stretched to the front cameras' size, K rows 0 / 1
+    scaled alike, so a 3-D point still lands on the same image content (pixel-corner convention)."""
+    import cv2
+
+    front = np.zeros((12, 20, 3), np.uint8)
+    side = np.zeros((6, 20, 3), np.uint8)
+    side[2:4, 8:12] = 255  # a bright patch: rows 2-3 of 6 -> rows 4-7 of 12
+    k = np.array([[10.0, 0.0, 10.0], [0.0, 10.0, 3.0], [0.0, 0.0, 1.0]])
+    images = {}
+    for name, img in (('CAM_FRONT', front), ('CAM_SIDE', side)):
+        path = str(tmp_path / f'{name}.png')
+        cv2.imwrite(path, img)
+        images[name] = dict(img_path=path, cam2img=k, lidar2cam=np.eye(4))
+    results = dict(images=images, ego2global=np.eye(4), token='t0')
+    out = LaGSLoadMultiViewImages(camera_names=('CAM_FRONT', 'CAM_SIDE'), resize_to=(12, 20))(dict(results))
+    assert out['img'].shape == (2, 12, 20, 3)
+    np.testing.assert_allclose(out['cam2img'][0, :3, :3], k)  # already that size: untouched
+    np.testing.assert_allclose(out['cam2img'][1, :3, :3], np.diag([1.0, 2.0, 1.0]) @ k)
+    # bilinear x2 (align_corners=False): output row i samples input row (i + 0.5) / 2 - 0.5, so the
+    # patch (input rows 2-3) covers output rows 4-7 with quarter-weight edges (hand-computed)
+    expected = [0, 0, 0, 64, 191, 255, 255, 191, 64, 0, 0, 0]
+    np.testing.assert_array_equal(out['img'][1, :, 10, 0], expected)
+    point = np.array([0.0, 0.0, 1.0])  # on the optical axis: (cx, cy) before and after
+    uv = out['cam2img'][1, :3, :3] @ point
+    assert uv[1] / uv[2] == pytest.approx(6.0) and uv[0] / uv[2] == pytest.approx(10.0)
+    with pytest.raises(ValueError, match=r'resize_to must be \(H, W\)'):
+        LaGSLoadMultiViewImages(resize_to=(12,))

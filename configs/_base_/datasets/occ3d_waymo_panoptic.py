@@ -18,15 +18,13 @@ grid_frame = 'lidar'
 load_points = dict(
     type='LoadPointsFromFile', coord_type='LIDAR', load_dim=6, use_dim=5, backend_args=backend_args
 )
-# Known difference from the release (docs/parity.md): its loader stretches the 1920 x 886 side
-# images to 1920 x 1280 (bilinear, antialiased; cam2img rows scaled alike) before the crop;
-# LaGSLoadMultiViewImages zero-pads them at the bottom instead, so the bottom-aligned crop of a side
-# camera differs from the release's.
+# As the release's loader: the 1920 x 886 side images are stretched to the front cameras' 1920 x 1280
+# (antialiased bilinear, cam2img rows 0 / 1 scaled alike) before the crop.
 load_images = dict(
     type='LaGSLoadMultiViewImages',
     camera_names=camera_names,
     backend_args=backend_args,
-    pad_to_common_size=True,  # side cameras are 1920 x 886, front ones 1920 x 1280
+    resize_to=(1280, 1920),
 )
 # The release's transform as for nuScenes (see there): RandomScaleAndCropImages(size=[256, 704],
 # scale=[0.345, 0.41], h_offset=[1.0, 1.0]) for training, ScaleAndCropImages(size=[256, 704],

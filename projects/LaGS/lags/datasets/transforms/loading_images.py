@@ -10,6 +10,7 @@ from mmcv.transforms import BaseTransform
 from mmdet3d.registry import TRANSFORMS
 
 from ..file_io import read_bytes
+from .image_aug import resize_antialiased
 
 NUSCENES_CAMERA_NAMES: tuple[str, ...] = (
     'CAM_FRONT',
@@ -66,6 +67,10 @@ class LaGSLoadMultiViewImages(BaseTransform):
         pad_to_common_size: zero-pad every image at the bottom / right to the largest height and
             width of the rig (Waymo: side cameras 1920 x 886, front ones 1920 x 1280) instead of
             rejecting mixed sizes; intrinsics are unchanged by such padding.
+        resize_to: (H, W) pixels every image is resized to first (antialiased bilinear), its
+            ``cam2img`` rows 0 and 1 scaled by W' / W and H' / H (the pixel-corner convention): the
+            release's Waymo loader stretches the 1920 x 886 side images to 1920 x 1280 this way.
+            None: images keep their size.
     """
 
     def __init__(
@@ -75,9 +80,13 @@ class LaGSLoadMultiViewImages(BaseTransform):
         color_type: str = 'color',
         backend_args: dict | None = None,
         pad_to_common_size: bool = False,
+        resize_to: Sequence[int] | None = None,
     ) -> None:
         if len(camera_names) == 0:
             raise ValueError('camera_names is empty')
+        if resize_to is not None and (len(resize_to) != 2 or min(int(v) for v in resize_to) < 1):
+            raise ValueError(f'resize_to must be (H, W) positive pixels, got {resize_to!r}')
+        self.resize_to = None if resize_to is None else (int(resize_to[0]), int(resize_to[1]))
         self.camera_names = tuple(camera_names)
         self.to_float32 = to_float32
         self.color_type = color_type
@@ -104,6 +113,14 @@ class LaGSLoadMultiViewImages(BaseTransform):
                 raise OSError(f'{where}: could not decode image {path} ({type(e).__name__}: {e})') from e
             if img is None:
                 raise OSError(f'{where}: could not decode image {path} ({len(raw)} bytes)')
+            k = _as_4x4(info['cam2img'], f'{cam}.cam2img', where)
+            if self.resize_to is not None and img.shape[:2] != self.resize_to:
+                scale = np.diag(
+                    [self.resize_to[1] / img.shape[1], self.resize_to[0] / img.shape[0], 1.0, 1.0]
+                )
+                resized = resize_antialiased(img if img.ndim == 3 else img[..., None], self.resize_to)
+                img = resized if img.ndim == 3 else resized[..., 0]
+                k = scale @ k
             if imgs and img.shape != imgs[0].shape and not self.pad_to_common_size:
                 raise ValueError(
                     f'{where}: image {path} has shape {img.shape}, camera 0 has {imgs[0].shape} '
@@ -111,7 +128,7 @@ class LaGSLoadMultiViewImages(BaseTransform):
                 )
             imgs.append(img)
             paths.append(path)
-            cam2img.append(_as_4x4(info['cam2img'], f'{cam}.cam2img', where))
+            cam2img.append(k)
             l2c = _as_4x4(info['lidar2cam'], f'{cam}.lidar2cam', where)
             lidar2cam.append(l2c)
             # Waymo-style infos carry no cam2ego: derive it through the LiDAR frame
