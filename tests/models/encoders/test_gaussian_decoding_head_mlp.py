@@ -7,7 +7,7 @@ import torch
 from mmdet3d.registry import MODELS
 
 from lags.models.encoders import GaussianDecodingHead
-from lags.models.encoders.gaussian_decoding_head import query_mlp
+from lags.models.layers import LaGSQueryMLP
 from lags.structures import GridSpec
 
 RANGE = (-4.0, -4.0, -1.0, 4.0, 4.0, 1.0)
@@ -44,7 +44,7 @@ def test_mlp_layout_and_keys():
         }
         assert {k for k in keys if k.startswith(name + '.')} == expected
     assert not hasattr(head, 'norm') and not hasattr(head, 'offset')
-    assert len(query_mlp(4, 3, 0, True)) == 1
+    assert len(LaGSQueryMLP(4, 3, 0, True)) == 1
 
 
 def test_semantic_prior_initialises_the_last_bias():

@@ -5,7 +5,6 @@ from .panoptic_fusion_head import LaGSPanopticFusionHead
 from .panoptic_merge import MERGE_MODES, merge_panoptic
 from .petr_position_embedding import LaGSPETRPositionEmbedding3D
 from .positional_encoding import sine_encoding
-from .query_mlp import LaGSQueryMLP
 from .track_occ_decoder import TrackOccDecoder
 from .track_occ_decoder_layer import TrackOccDecoderLayer
 
@@ -16,7 +15,6 @@ __all__ = [
     'LaGSMultiViewSineEmbedding',
     'LaGSPETRPositionEmbedding3D',
     'LaGSPanopticFusionHead',
-    'LaGSQueryMLP',
     'TrackOccDecoder',
     'TrackOccDecoderLayer',
     'merge_panoptic',

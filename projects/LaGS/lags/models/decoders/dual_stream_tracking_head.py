@@ -16,10 +16,10 @@ from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule, bias_init_with_prob
 from torch import Tensor, nn
 
+from ..layers.query_mlp import LaGSQueryMLP
 from .multiview_sine_embedding import LaGSMultiViewSineEmbedding
 from .petr_position_embedding import LaGSPETRPositionEmbedding3D
 from .positional_encoding import sine_encoding
-from .query_mlp import LaGSQueryMLP
 from .track_occ_decoder_layer import TrackOccDecoderLayer
 
 #: Box-code dims of the released head that hold x, y, z (sigmoid + reference refinement).

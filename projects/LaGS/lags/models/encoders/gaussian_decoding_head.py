@@ -10,6 +10,7 @@ from mmengine.model import BaseModule
 from torch import Tensor, nn
 
 from ...structures import GridSpec
+from ..layers.query_mlp import LaGSQueryMLP
 
 #: ``decoder`` choices: one LayerNorm then a linear layer per output, or three MLP decoders (released).
 DECODER_KINDS = ('linear', 'mlp')
@@ -17,25 +18,6 @@ DECODER_KINDS = ('linear', 'mlp')
 COORD_FRAMES = ('metres', 'unit')
 #: Split of the geometry decoder's output: centre offset, scale, quaternion (w, x, y, z), opacity.
 GEOMETRY_SPLIT = (3, 3, 4, 1)
-
-
-def query_mlp(in_dims: int, out_dims: int, num_hidden_layers: int, with_norm: bool) -> nn.Sequential:
-    """``num_hidden_layers`` x [Linear(->in_dims), LayerNorm | Identity, ReLU], then Linear(->out_dims).
-
-    Every hidden block keeps three slots, so the layers sit at indices 0, 3, 6, ... and the norms at
-    1, 4, ... whether or not they are LayerNorms (Identity has no parameters).
-    """
-    if num_hidden_layers < 0:
-        raise ValueError(f'num_hidden_layers must be >= 0, got {num_hidden_layers}')
-    layers: list[nn.Module] = []
-    for _ in range(num_hidden_layers):
-        layers += [
-            nn.Linear(in_dims, in_dims),
-            nn.LayerNorm(in_dims) if with_norm else nn.Identity(),
-            nn.ReLU(),
-        ]
-    layers.append(nn.Linear(in_dims, out_dims))
-    return nn.Sequential(*layers)
 
 
 @MODELS.register_module()
@@ -57,9 +39,10 @@ class GaussianDecodingHead(BaseModule):
     * ``'linear'`` (default): a shared LayerNorm, then one linear layer per output. The offset starts
       at zero and the rotation at the identity.
     * ``'mlp'`` (the released model): three MLPs of ``num_hidden_layers`` hidden layers
-      (:func:`query_mlp`): ``semantic_decoder`` (LayerNorm; -> ``num_sem_classes``, last bias at the
-      prior ``semantic_prior``), ``geometry_decoder`` (no norm; -> 11 = offset 3, scale 3,
-      quaternion 4, opacity 1) and ``feature_decoder`` (LayerNorm; -> ``feat_channels``).
+      (:class:`~lags.models.layers.LaGSQueryMLP`): ``semantic_decoder`` (LayerNorm;
+      -> ``num_sem_classes``, last bias at the prior ``semantic_prior``), ``geometry_decoder`` (no
+      norm; -> 11 = offset 3, scale 3, quaternion 4, opacity 1) and ``feature_decoder`` (LayerNorm;
+      -> ``feat_channels``).
 
     Args:
         grid (GridSpec | Mapping): the voxel grid whose range bounds the centres.
@@ -110,9 +93,13 @@ class GaussianDecodingHead(BaseModule):
         if decoder == 'linear':
             self._build_linear(embed_dims, feat_channels, num_sem_classes)
         else:
-            self.semantic_decoder = query_mlp(embed_dims, num_sem_classes, num_hidden_layers, True)
-            self.geometry_decoder = query_mlp(embed_dims, sum(GEOMETRY_SPLIT), num_hidden_layers, False)
-            self.feature_decoder = query_mlp(embed_dims, feat_channels, num_hidden_layers, True)
+            if num_hidden_layers < 0:
+                raise ValueError(
+                    f'GaussianDecodingHead: num_hidden_layers must be >= 0, got {num_hidden_layers}'
+                )
+            self.semantic_decoder = LaGSQueryMLP(embed_dims, num_sem_classes, num_hidden_layers, True)
+            self.geometry_decoder = LaGSQueryMLP(embed_dims, sum(GEOMETRY_SPLIT), num_hidden_layers, False)
+            self.feature_decoder = LaGSQueryMLP(embed_dims, feat_channels, num_hidden_layers, True)
             if semantic_prior is not None:
                 bias = -math.log((1.0 - semantic_prior) / semantic_prior)
                 nn.init.constant_(self.semantic_decoder[-1].bias, bias)

@@ -11,6 +11,7 @@ from .multiview_image_sine_encoding import LaGSMultiViewSineEncoding, image_padd
 from .perspective_ray_encoding import LaGSPerspectiveRayEncoding
 from .post_norm_attention import LaGSPostNormAttention
 from .post_norm_ffn import LaGSPostNormFFN
+from .query_mlp import LaGSQueryMLP
 from .serialization_order import serialization_order
 from .serialized_window_attention import LaGSSerializedWindowAttention
 from .sliding_window_self_attention import LaGSSlidingWindowSelfAttention
@@ -42,5 +43,6 @@ __all__ = [
     'LaGSPerspectiveRayEncoding',
     'LaGSPostNormAttention',
     'LaGSPostNormFFN',
+    'LaGSQueryMLP',
     'LaGSSlidingWindowSelfAttention',
 ]

@@ -31,6 +31,8 @@ from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor, nn
 
+from ..layers.query_mlp import LaGSQueryMLP
+
 #: Box normalisation range of the released model, metres [x0, y0, z0, x1, y1, z1].
 RELEASED_PC_RANGE = (-51.2, -51.2, -1.0, 51.2, 51.2, 5.4)
 #: The time stamps are a float32 ``arange`` up to 1 + this (so that 1 itself is included).
@@ -64,15 +66,6 @@ def time_stamp_encoding(num_steps: int, num_feats: int, like: Tensor, temperatur
     wavelengths = temperature ** (2.0 * pair / num_feats)
     angles = (stamps * (2.0 * math.pi))[:, None] / wavelengths  # (T, F/2)
     return torch.stack([angles.sin(), angles.cos()], -1).flatten(-2).to(like.dtype)
-
-
-def _branch(embed_dims: int, out_dims: int, num_hidden: int) -> nn.Sequential:
-    """``num_hidden`` x (Linear, LayerNorm, ReLU), then Linear -> ``out_dims``."""
-    layers: list[nn.Module] = []
-    for _ in range(num_hidden):
-        layers += [nn.Linear(embed_dims, embed_dims), nn.LayerNorm(embed_dims), nn.ReLU(inplace=True)]
-    layers.append(nn.Linear(embed_dims, out_dims))
-    return nn.Sequential(*layers)
 
 
 @dataclass(frozen=True)
@@ -190,9 +183,9 @@ class PFTrackSTReasoner(BaseModule):
         self.history_temporal = stack(num_history_layers)
         self.history_spatial = stack(num_history_layers)
         self.future_temporal = stack(num_future_layers)
-        self.cls_branch = _branch(embed_dims, num_classes, num_reg_fcs)
-        self.box_branch = _branch(embed_dims, code_size, num_reg_fcs)
-        self.motion_branch = _branch(embed_dims, motion_dims, num_reg_fcs)
+        self.cls_branch = LaGSQueryMLP(embed_dims, num_classes, num_reg_fcs, with_norm=True)
+        self.box_branch = LaGSQueryMLP(embed_dims, code_size, num_reg_fcs, with_norm=True)
+        self.motion_branch = LaGSQueryMLP(embed_dims, motion_dims, num_reg_fcs, with_norm=True)
         self.time_mlp = nn.Sequential(
             nn.Linear(embed_dims, embed_dims), nn.ReLU(), nn.Linear(embed_dims, embed_dims)
         )

@@ -1,4 +1,5 @@
-"""Prediction MLP of decoder queries (class, box and mask-embedding heads of the released LaGS head)."""
+"""The prediction MLP of queries in the released LaGS model (its ``QueryDecoder``): the decoder's class,
+box and mask heads, the Gaussian heads of the encoder and the ST-Refiner's heads."""
 
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ class LaGSQueryMLP(nn.Sequential):
     """
 
     def __init__(self, embed_dims: int, out_dims: int, num_hidden: int = 2, with_norm: bool = False) -> None:
+        if num_hidden < 0:
+            raise ValueError(f'LaGSQueryMLP: num_hidden must be >= 0, got {num_hidden}')
         layers: list[nn.Module] = []
         for _ in range(num_hidden):
             layers += [
