@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from ...engine.checkpoint import checkpoint_fit
 from .common import OfficialKeyError
 
 #: Where the weights of a released checkpoint live (``--raw``: the non-averaged ones).
@@ -240,23 +241,9 @@ def check_fits_model(converted: Mapping[str, Tensor], model: nn.Module, source: 
     """Raises :class:`OfficialKeyError` unless ``converted`` loads strictly into ``model``: it names the
     missing keys, the unexpected keys and every shape mismatch (a Waymo checkpoint given a nuScenes config
     shows up as the class-count layers)."""
-    ours = model.state_dict()
-    missing = [k for k in ours if k not in converted]
-    unexpected = [k for k in converted if k not in ours]
-    shapes = [
-        f'{k}: checkpoint {tuple(converted[k].shape)} vs model {tuple(ours[k].shape)}'
-        for k in ours
-        if k in converted and tuple(converted[k].shape) != tuple(ours[k].shape)
-    ]
-    problems = []
-    if missing:
-        problems.append(f'{len(missing)} key(s) of the model are missing from the checkpoint: {missing[:15]}')
-    if unexpected:
-        problems.append(f'{len(unexpected)} unexpected key(s) the model does not have: {unexpected[:15]}')
-    if shapes:
-        problems.append(f'{len(shapes)} shape mismatch(es): {shapes[:10]}')
-    if problems:
-        raise OfficialKeyError(f'{source} does not fit the model of the config:\n  ' + '\n  '.join(problems))
+    fit = checkpoint_fit(model.state_dict(), converted)
+    if not fit.exact:
+        raise OfficialKeyError(f'{source} does not fit the model of the config:\n{fit.describe()}')
 
 
 def check_dataset(variant: OfficialVariant, num_occ_classes: int, config: str) -> None:
