@@ -77,7 +77,7 @@ def _inputs(args, device: torch.device) -> dict:
     cam2img, lidar2cam, source = _calibration(args.cams)
     aug = torch.eye(4, dtype=torch.float64)
     aug[0, 0] = aug[1, 1] = 0.5
-    aug[1, 3] = -130.0
+    aug[1, 2] = -130.0  # crop 130 rows (the pipeline's depth-scaled img_aug_mat: column 2)
     b, n, d, (h, w) = args.batch, args.cams, args.bins, args.feat
     logits = torch.randn(b, n, d, h, w, generator=gen)
     return dict(
@@ -90,8 +90,9 @@ def _inputs(args, device: torch.device) -> dict:
     )
 
 
-def baseline_lift(depth, context, cam2img, lidar2cam, img_aug_matrix, depth_centres, vt) -> torch.Tensor:
-    """The straightforward way: loop over cameras, outer product per camera, scatter-add."""
+def baseline_lift(depth, context, cam2img, lidar2cam, img_aug_matrix, bin_depths, vt) -> torch.Tensor:
+    """The straightforward way: loop over cameras, outer product per camera, scatter-add (float64
+    geometry; the release's corner rays, bin starts and truncation)."""
     bsz, ncam, nbin, h, w = depth.shape
     chans = context.shape[2]
     nx, ny, nz = vt.grid.shape
@@ -101,9 +102,9 @@ def baseline_lift(depth, context, cam2img, lidar2cam, img_aug_matrix, depth_cent
     out = context.new_zeros(bsz, nx * ny * nz, chans)
     ds = vt.downsample
     dev = depth.device
-    us = ((torch.arange(w, device=dev) + 0.5) * ds).double()
-    vs = ((torch.arange(h, device=dev) + 0.5) * ds).double()
-    dc = depth_centres.to(dev)
+    us = (torch.arange(w, device=dev) * ds).double()
+    vs = (torch.arange(h, device=dev) * ds).double()
+    dc = bin_depths.to(dev).double()
     frustum = torch.stack(
         [
             us.view(1, 1, w).expand(nbin, h, w),
@@ -115,12 +116,12 @@ def baseline_lift(depth, context, cam2img, lidar2cam, img_aug_matrix, depth_cent
     )  # (D, h, w, 4)
     for b in range(bsz):
         for n in range(ncam):
-            orig = frustum @ torch.linalg.inv(img_aug_matrix[b, n].double()).T
-            pix = torch.cat([orig[..., :2] * orig[..., 2:3], orig[..., 2:3]], dim=-1)
-            cam = pix @ torch.linalg.inv(cam2img[b, n].double()).T
+            pix = torch.cat([frustum[..., :2] * frustum[..., 2:3], frustum[..., 2:3]], dim=-1)
+            k_aug = img_aug_matrix[b, n, :3, :3].double() @ cam2img[b, n].double()
+            cam = pix @ torch.linalg.inv(k_aug).T
             cam = torch.cat([cam, torch.ones_like(cam[..., :1])], dim=-1)
             pts = (cam @ torch.linalg.inv(lidar2cam[b, n].double()).T)[..., :3]
-            idx = torch.floor((pts - gmin) / vsize).long().reshape(-1, 3)
+            idx = ((pts - gmin) / vsize).long().reshape(-1, 3)  # truncation toward zero
             keep = ((idx >= 0) & (idx < shape)).all(dim=1)
             flat = (idx[:, 0] * ny + idx[:, 1]) * nz + idx[:, 2]
             feat = depth[b, n].unsqueeze(-1) * context[b, n].permute(1, 2, 0).unsqueeze(0)
@@ -157,7 +158,7 @@ class Bench:
         depth = self.inp['depth'].detach().requires_grad_(backward)
         context = self.inp['context'].detach().requires_grad_(backward)
         if variant == 'baseline':
-            out = baseline_lift(depth, context, depth_centres=self.vt.depth_centres, vt=self.vt, **self.geo)
+            out = baseline_lift(depth, context, bin_depths=self.vt.bin_depths, vt=self.vt, **self.geo)
         elif variant == 'lags (plan + pool)':
             out = self.pool(depth, context, self.vt.build_plan(self.feat, **self.geo))
         else:

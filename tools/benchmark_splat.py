@@ -1,21 +1,24 @@
-"""Speed and memory of ``lags.ops.gaussian_splat`` against a cube-bounded splat, same run.
+"""Speed and memory of ``lags.ops.gaussian_splat``: the release's cube against the cutoff option.
 
 Scene: the paper's two streams, 8192 fine Gaussians (scales 0.1-1.5 m) and 512 coarse ones
 (1-3 m), random rotations and opacities, C feature channels, on the Occ3D grid (200 x 200 x 16,
 0.4 m voxels, grid_min (-40, -40, -1)).
 
-* ours: each Gaussian bounded by its tight axis-aligned box (half-extent 3 sqrt(Sigma_aa)), whose
-  (x, y) columns are walked with the z-interval inside the cutoff ellipsoid solved in closed form.
-* baseline: each Gaussian bounded by a cube of radius ceil(3 * largest scale / voxel) voxels around
-  its centre voxel, the bound GaussianFormer-2's splatting op uses, with the Mahalanobis test
-  evaluated at every voxel of the cube (``box_scan=True``), on the chunked PyTorch engine.
+* release (the default, the paper configs): each Gaussian reaches every voxel of the cube of radius
+  max(1, ceil(3 * largest scale / voxel)) around its centre voxel, no Mahalanobis test (the
+  release's ``vsplat3d``).
+* cutoff (``cutoff=3``, a speed option, not the release's numbers): only the cube voxels within
+  3 sigma; each cube is cut to the ellipsoid's tight axis-aligned box, whose (x, y) columns are
+  walked with the z-interval inside the ellipsoid solved in closed form.
 
-Each bound runs on the engines of ``splat_with_footprints`` for the device: on CPU the chunked
+Each variant runs on the engines of ``splat_with_footprints`` for the device: on CPU the chunked
 PyTorch path (pairs as tensors, C-wide work as CSR sparse products) and the fused CPU kernel (the
 default on CPU); on CUDA the chunked PyTorch path and the Triton kernels (the default on CUDA where
-triton is installed). The table gives every variant against the baseline, so the gain of the
-bound (same engine, other bound) and of the engine (same bound, other engine) can be read apart; a
-float64 check on a small scene confirms that all variants compute the same volumes and gradients.
+triton is installed). The table gives every variant against the baseline (the release cube on the
+chunked PyTorch engine), so the cost of the cube (same engine, other bound) and the gain of the
+engine (same bound, other engine) can be read apart; a float64 check on a small scene confirms that
+the engines compute the same volumes and gradients for each variant, and that the cutoff's column
+solve equals testing every cube voxel.
 
 Every measurement runs in a fresh subprocess (peak RSS on CPU, ``max_memory_allocated`` on CUDA).
 Also printed: cost against the number of Gaussians (should grow linearly) and the peak memory of
@@ -45,7 +48,13 @@ import torch
 
 from lags.ops import gaussian_splat, sliding_window_attention
 from lags.ops.cpu_kernels import load_splat_kernel
-from lags.ops.gaussian_splat import cube_footprint, gaussian_precision, splat_with_footprints, tight_footprint
+from lags.ops.gaussian_splat import (
+    cube_footprint,
+    gaussian_precision,
+    pdf_weight_scale,
+    splat_footprints,
+    splat_with_footprints,
+)
 from lags.ops.triton import triton_available
 
 GRID_MIN = (-40.0, -40.0, -1.0)
@@ -86,59 +95,82 @@ def make_scene(num_fine, num_coarse, channels, device, seed=0):
     return [t.to(device).requires_grad_() for t in (means, scales, rotations, opacities, features)]
 
 
-def cube_bounded_splat(
-    means, scales, rotations, opacities, features, grid_min, voxel_size, grid_shape, cutoff, backend=None
+#: The variants measured: kind -> cutoff passed to gaussian_splat.
+KINDS = {'release': None, 'cutoff': CUTOFF}
+KIND_LABELS = {'release': 'release cube', 'cutoff': 'cutoff 3 (option)'}
+
+
+def splat_kind(kind):
+    """gaussian_splat with the variant's cutoff (same arguments otherwise)."""
+
+    def fn(means, scales, rotations, opacities, features, grid_min, voxel_size, grid_shape, backend=None):
+        return gaussian_splat(
+            means, scales, rotations, opacities, features, grid_min, voxel_size, grid_shape, KINDS[kind],
+            backend=backend,
+        )  # fmt: skip
+
+    return fn
+
+
+def cube_scan_with_cutoff(
+    means, scales, rotations, opacities, features, grid_min, voxel_size, grid_shape, backend=None
 ):
-    """The baseline: eqs. (1)-(2) over cube footprints, every voxel of the cube tested."""
+    """The cutoff variant computed by testing every voxel of each release cube (``box_scan=True``)."""
     precision, _ = gaussian_precision(scales, rotations)
-    weight_scale = opacities / scales.prod(-1)
     gmin = torch.tensor(grid_min, dtype=means.dtype, device=means.device)
     vsize = torch.tensor(voxel_size, dtype=means.dtype, device=means.device)
     with torch.no_grad():
-        lo, size = cube_footprint(means, scales, gmin, vsize, grid_shape, cutoff)
+        lo, size = cube_footprint(means, scales, gmin, vsize, grid_shape)[:2]
     return splat_with_footprints(
-        means, precision, weight_scale, features, lo, size, gmin, vsize, grid_shape, cutoff,
-        box_scan=True, backend=backend,
+        means, precision, pdf_weight_scale(opacities, scales), features, lo, size, gmin, vsize, grid_shape,
+        CUTOFF, box_scan=True, backend=backend,
     )  # fmt: skip
 
 
 def box_voxels(inputs, kind):
-    """Voxels in all footprint boxes (the baseline tests each; ours solves columns of its box)."""
-    means, scales, rotations = (t.detach() for t in inputs[:3])
+    """Voxels in all footprint boxes: the release visits each; the cutoff variant solves columns."""
+    means, scales, rotations, opacities = (t.detach() for t in inputs[:4])
     gmin = torch.tensor(GRID_MIN)
     vsize = torch.full((3,), VOXEL)
-    if kind == 'cube':
-        _, size = cube_footprint(means, scales, gmin, vsize, GRID_SHAPE, CUTOFF)
-    else:
-        _, size = tight_footprint(
-            means, gaussian_precision(scales, rotations)[1], gmin, vsize, GRID_SHAPE, CUTOFF
-        )
+    cov_diag = gaussian_precision(scales, rotations)[1]
+    _, size = splat_footprints(means, scales, cov_diag, opacities, gmin, vsize, GRID_SHAPE, KINDS[kind])[:2]
     return int(size.prod(-1).sum())
 
 
 def agreement(device, fine=96, coarse=8, channels=5):
-    """Max relative difference, in float64, between the variants on a small scene (all should agree).
+    """Max relative difference, in float64, between computations of the same function on a small scene:
+    every engine per variant, and the cutoff variant's column solve against a scan of the cubes.
 
     float64 because in float32 the result near the cutoff surface depends on rounding (a pair with
     q within ~1e-5 of cutoff**2 may fall on either side), so float32 variants differ by design.
     """
     inputs = [t.detach().double() for t in make_scene(fine, coarse, channels, device, seed=1)]
     engines = device_engines(device)
-    outputs = []
-    for fn in (gaussian_splat, cube_bounded_splat):
-        for engine in engines:
+    groups = {
+        'release': [(splat_kind('release'), e) for e in engines],
+        'cutoff': [(splat_kind('cutoff'), e) for e in engines]
+        + [(cube_scan_with_cutoff, e) for e in engines],
+    }
+    worst = 0.0
+    for members in groups.values():
+        outputs = []
+        for fn, engine in members:
             leaves = [t.clone().requires_grad_() for t in inputs]
-            occ, feat = fn(*leaves, GRID_MIN, (VOXEL,) * 3, GRID_SHAPE, CUTOFF, backend=engine)
+            occ, feat = fn(*leaves, GRID_MIN, (VOXEL,) * 3, GRID_SHAPE, backend=engine)
             weights = torch.linspace(-1.0, 1.0, channels, dtype=feat.dtype, device=device).view(
                 1, -1, 1, 1, 1
             )
             (occ.sum() + (feat * weights).sum()).backward()
             outputs.append([occ.detach(), feat.detach()] + [t.grad for t in leaves])
-    return max(
-        float((a - b).abs().max() / b.abs().max().clamp(min=1e-30))
-        for other in outputs[1:]
-        for a, b in zip(other, outputs[0])
-    )
+        worst = max(
+            [worst]
+            + [
+                float((a - b).abs().max() / b.abs().max().clamp(min=1e-30))
+                for other in outputs[1:]
+                for a, b in zip(other, outputs[0])
+            ]
+        )
+    return worst
 
 
 # ------------------------------------------------------------------ worker side
@@ -159,14 +191,14 @@ def worker(args):
     device = args.device
     torch.manual_seed(0)
     out = {}
-    if args.worker in ('ours', 'cube'):
+    if args.worker in KINDS:
         if device == 'cpu' and args.backend != 'torch':
             load_splat_kernel(required=True)  # build / load the fused kernel before the clock starts
         inputs = make_scene(args.fine, args.coarse, args.channels, device)
-        fn = gaussian_splat if args.worker == 'ours' else cube_bounded_splat
+        fn = splat_kind(args.worker)
 
         def splat():
-            return fn(*inputs, GRID_MIN, (VOXEL,) * 3, GRID_SHAPE, CUTOFF, backend=args.backend)
+            return fn(*inputs, GRID_MIN, (VOXEL,) * 3, GRID_SHAPE, backend=args.backend)
 
         if device.startswith('cuda'):  # compile the Triton kernels / warm the allocator off the clock
             occ, feat = splat()
@@ -183,7 +215,7 @@ def worker(args):
     else:
         base = _rss_kib('VmRSS:')
     t0 = time.perf_counter()
-    if args.worker in ('ours', 'cube'):
+    if args.worker in KINDS:
         forward, backward = [], []
         for _ in range(max(1, args.repeats)):  # the median of the repeats is reported
             t0 = time.perf_counter()
@@ -227,7 +259,7 @@ def s2go(args):
     print(f'{"engine":<18}{"forward ms":>12}{"backward ms":>13}{"total ms":>10}{"peak MiB":>10}')
     for engine in device_engines(args.device):
         r = run_worker(
-            args, worker='ours', backend=engine, fine=S2GO_GAUSSIANS, coarse=0, repeats=args.repeats
+            args, worker='release', backend=engine, fine=S2GO_GAUSSIANS, coarse=0, repeats=args.repeats
         )
         if 'error' in r:
             print(f'{ENGINE_LABELS[engine]:<18} failed: {r["error"]}')
@@ -310,23 +342,22 @@ def main(argv=None):
     fine, coarse = (2048, 128) if args.quick else (8192, 512)
     print(f'device {args.device}, threads {torch.get_num_threads()}, C = {args.channels}, grid {GRID_SHAPE}')
 
-    # 1. ours vs cube-bounded, same scene; every variant in its own process.
+    # 1. the release cube vs the cutoff option, same scene; every variant in its own process.
     scene = make_scene(fine, coarse, 1, 'cpu')
-    pairs = {kind: box_voxels(scene, kind) for kind in ('ours', 'cube')}
+    pairs = {kind: box_voxels(scene, kind) for kind in KINDS}
     engines = device_engines(args.device)
-    variants = [(kind, engine) for kind in ('cube', 'ours') for engine in engines]
+    variants = [(kind, engine) for kind in KINDS for engine in engines]
     res = {v: run_worker(args, worker=v[0], backend=v[1], fine=fine, coarse=coarse) for v in variants}
     print(f'\n{fine} fine + {coarse} coarse Gaussians, forward + backward')
     print(
         f'{"bound":<20}{"engine":<16}{"box voxels (M)":>15}{"forward s":>11}{"backward s":>12}'
         f'{"total s":>9}{"vs baseline":>13}{"peak MiB":>10}'
     )
-    baseline = res[('cube', 'torch')]
+    baseline = res[('release', 'torch')]
     t_base = baseline.get('forward_s', math.nan) + baseline.get('backward_s', math.nan)
     for kind, engine in variants:
         r = res[(kind, engine)]
-        name = 'cube (GF-2 bound)' if kind == 'cube' else 'tight box (ours)'
-        label = ENGINE_LABELS[engine]
+        name, label = KIND_LABELS[kind], ENGINE_LABELS[engine]
         if 'error' in r:
             print(f'{name:<20}{label:<16} failed: {r["error"]}')
             continue
@@ -335,32 +366,34 @@ def main(argv=None):
             f'{name:<20}{label:<16}{pairs[kind] / 1e6:>15.2f}{r["forward_s"]:>11.2f}{r["backward_s"]:>12.2f}'
             f'{total:>9.2f}{t_base / total:>12.2f}x{r["peak_mib"]:>10.0f}'
         )
-    default = ('ours', engines[-1])  # what backend='auto' runs on the device
+    default = ('release', engines[-1])  # what backend='auto' runs on the device (paper configs)
     if 'error' not in res[default] and math.isfinite(t_base):
-        t_ours = res[default]['forward_s'] + res[default]['backward_s']
-        fewer = pairs['cube'] / pairs['ours']
+        t_default = res[default]['forward_s'] + res[default]['backward_s']
         print(
-            f'speed-up of gaussian_splat (default engine) over the cube-bounded baseline (chunked PyTorch, '
-            f'every cube voxel tested): {t_base / t_ours:.2f}x; box voxels {fewer:.2f}x fewer; '
-            f'occupied fraction {res[default]["occupied"]:.3f}'
+            f'speed-up of gaussian_splat (default engine, release cube) over the chunked PyTorch engine: '
+            f'{t_base / t_default:.2f}x; occupied fraction {res[default]["occupied"]:.3f}'
         )
-    if args.device == 'cpu' and all('error' not in res[(k, 'cpp')] for k in ('cube', 'ours')):
-        t_fc = res[('cube', 'cpp')]['forward_s'] + res[('cube', 'cpp')]['backward_s']
-        t_fo = res[('ours', 'cpp')]['forward_s'] + res[('ours', 'cpp')]['backward_s']
-        print(f'same fused engine, cube bound / tight bound: {t_fc / t_fo:.2f}x (the bound alone)')
-    print(f'float64 agreement of the variants (occ, feat, all five gradients): {agreement(args.device):.1e}')
+    fast = engines[-1]
+    if all('error' not in res[(k, fast)] for k in KINDS):
+        t_r = res[('release', fast)]['forward_s'] + res[('release', fast)]['backward_s']
+        t_c = res[('cutoff', fast)]['forward_s'] + res[('cutoff', fast)]['backward_s']
+        print(
+            f'same {ENGINE_LABELS[fast]} engine, release cube / cutoff 3: {t_r / t_c:.2f}x time, '
+            f"{pairs['release'] / pairs['cutoff']:.2f}x box voxels (the cost of the release's cube)"
+        )
+    print(f'float64 agreement of the engines (occ, feat, all five gradients): {agreement(args.device):.1e}')
 
-    # 2. cost against the number of Gaussians (fine-stream scales), ours only.
+    # 2. cost against the number of Gaussians (fine-stream scales), the release cube.
     if not args.skip_scaling:
         counts = (512, 1024, 2048, 4096) if args.quick else (2048, 4096, 8192, 16384, 32768)
-        print(f'\ncost against the number of Gaussians (scales {FINE_SCALES} m), ours')
+        print(f'\ncost against the number of Gaussians (scales {FINE_SCALES} m), release cube')
         print(
             f'{"Gaussians":>10}{"box voxels (M)":>16}{"fwd+bwd s":>11}{"us / Gaussian":>15}{"peak MiB":>10}'
         )
         measured = []
         for num in counts:
-            r = run_worker(args, worker='ours', fine=num, coarse=0)
-            p = box_voxels(make_scene(num, 0, 1, 'cpu'), 'ours')
+            r = run_worker(args, worker='release', fine=num, coarse=0)
+            p = box_voxels(make_scene(num, 0, 1, 'cpu'), 'release')
             if 'error' in r:
                 print(f'{num:>10} failed: {r["error"]}')
                 continue

@@ -21,6 +21,9 @@ from __future__ import annotations
 import argparse
 import ast
 import itertools
+import numbers
+import os.path as osp
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -28,15 +31,62 @@ import mmengine
 import numpy as np
 from mmdet3d.registry import MODELS
 
-from lags.evaluation.functional import load_prediction, prediction_path
-from lags.evaluation.functional.prediction_io import LAYOUTS, save_prediction
+sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
+from eval_predictions import InputFileError, check_unique_frames, load_infos
+
+from lags.evaluation.functional import PredictionFileError, load_prediction, prediction_path
+from lags.evaluation.functional.prediction_io import LAYOUTS, from_official_ids, save_prediction
 from lags.models.trackers.associators import ASSOCIATORS, instances_from_panoptic, relabel
+from lags.structures import GridSpec
 
 #: Keys of the per-instance embeddings in a prediction file (the authors' release).
 OBJ_IDS_KEY = 'obj_idxes'
 OBJ_EMBED_KEY = 'obj_embeddings'
 #: Methods that compare embeddings.
 EMBEDDING_METHODS = ('minvis', 'ctvis')
+#: What each layout stores for "no instance" (``load_prediction`` returns 0 for it in both).
+NO_INSTANCE = {'ours': 0, 'official': -1}
+#: Track ids are relabelled in this type: a file's own type (uint8, int16...) could wrap new ids.
+ID_DTYPE = np.int64
+
+
+def check_instance_ids(inst: np.ndarray, path: Path, layout: str) -> None:
+    """Refuses negative instance ids (as read: "no instance" is 0 whatever the layout), which would
+    otherwise pass as "no instance"."""
+    negative = inst < 0
+    if negative.any():
+        raise PredictionFileError(
+            f'prediction file {path}: pano_inst holds negative ids {np.unique(inst[negative])[:5].tolist()} '
+            f'({int(negative.sum())} voxels); layout {layout!r} marks no instance with '
+            f'{NO_INSTANCE.get(layout, 0)} and instances with ids > 0: fix the writer or the --layout'
+        )
+
+
+def narrowest_lossless(ids: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """``ids`` (int64) in the input file's ``dtype`` when every id fits it, else left int64."""
+    info = np.iinfo(dtype)
+    if ids.size == 0 or (int(ids.min()) >= info.min and int(ids.max()) <= info.max):
+        return ids.astype(dtype)
+    return ids
+
+
+def checked_infos(ann_file: str | Path, scene_key: str) -> list[dict]:
+    """The infos of ``ann_file`` (``eval_predictions.load_infos``), each with a token, scene and
+    integer ``frame_idx``, no frame twice (``eval_predictions.check_unique_frames``)."""
+    infos = load_infos(ann_file)
+    for index, info in enumerate(infos):
+        if not isinstance(info, dict):
+            raise InputFileError(f'{ann_file}: info {index} is a {type(info).__name__}, not a dict')
+        missing = [k for k in ('token', scene_key, 'frame_idx') if k not in info]
+        if missing:
+            raise KeyError(f'{ann_file}: info {index} ({info.get("token", "no token")}) lacks {missing}')
+        if not isinstance(info['frame_idx'], numbers.Integral) or isinstance(info['frame_idx'], bool):
+            raise InputFileError(
+                f'{ann_file}: info {index} ({info["token"]}) has frame_idx {info["frame_idx"]!r}, '
+                'not an integer'
+            )
+    check_unique_frames([(i[scene_key], int(i['frame_idx']), i['token']) for i in infos], ann_file)
+    return infos
 
 
 def frame_pose(info: dict, frame: str) -> np.ndarray:
@@ -52,14 +102,21 @@ def frame_pose(info: dict, frame: str) -> np.ndarray:
     return pose
 
 
-def load_embeddings(path: Path) -> dict[int, np.ndarray] | None:
-    """Instance id -> embedding from a prediction file's ``obj_idxes`` / ``obj_embeddings``, or None."""
+def load_embeddings(path: Path, layout: str = 'ours') -> dict[int, np.ndarray] | None:
+    """Instance id -> embedding from a prediction file's ``obj_idxes`` / ``obj_embeddings``, or None.
+
+    The ids are returned in memory's convention (0 = none, ids from 1), the one ``load_prediction``
+    gives the volume: the release's ``obj_idxes`` (ids from 0, ``layout='official'``) are shifted by
+    one like its ``pano_inst``, so each embedding stays keyed by the id its voxels carry.
+    """
     with np.load(path, allow_pickle=False) as data:
         if OBJ_IDS_KEY not in data.files or OBJ_EMBED_KEY not in data.files:
             return None
         ids, embeds = data[OBJ_IDS_KEY].reshape(-1), data[OBJ_EMBED_KEY]
     if embeds.ndim != 2 or len(embeds) != len(ids):
         raise ValueError(f'{path}: {OBJ_EMBED_KEY} {embeds.shape} must be ({len(ids)}, C) for {OBJ_IDS_KEY}')
+    if layout == 'official':
+        ids = from_official_ids(ids)
     return {int(i): e for i, e in zip(ids, embeds)}
 
 
@@ -89,20 +146,23 @@ def track(
     """Re-associates every frame of ``ann_file``; returns the number of files written."""
     if method not in ASSOCIATORS:
         raise ValueError(f'METHOD must be one of {sorted(ASSOCIATORS)}, got {method!r}')
-    data = mmengine.load(str(ann_file))
-    if not isinstance(data, dict) or 'data_list' not in data:
-        raise KeyError(f'{ann_file}: expected an mmdet3d v2 info file with data_list')
+    infos = checked_infos(ann_file, scene_key)
+    data = mmengine.load(str(ann_file))  # readable: load_infos read it
+    metainfo = data.get('metainfo', {}) if isinstance(data, dict) else {}
     args = args or argparse.Namespace(grid_range=None, voxel_size=None, frame=None, ann_file=ann_file)
-    grid = build_grid(data.get('metainfo', {}), args)
+    grid = build_grid(metainfo, args)
+    grid_shape = GridSpec.coerce(grid).shape
     cfg = dict(type=ASSOCIATORS[method], grid=grid, **(tracker_cfg or {}))
     associator = MODELS.build(cfg)
-    infos = sorted(data['data_list'], key=lambda i: (str(i[scene_key]), int(i['frame_idx'])))
+    infos = sorted(infos, key=lambda i: (str(i[scene_key]), int(i['frame_idx'])))
     written = 0
     for _, scene in itertools.groupby(infos, key=lambda i: str(i[scene_key])):
         for index, info in enumerate(scene):
             src = prediction_path(pred_dir, info[scene_key], info['token'])
-            sem, inst = load_prediction(src, layout=layout)
-            embeddings = load_embeddings(src)
+            # the grid's shape: a wrong one names the file, the layout and both shapes
+            sem, inst = load_prediction(src, grid_shape, layout=layout)
+            check_instance_ids(inst, src, layout)
+            embeddings = load_embeddings(src, layout)
             if method in EMBEDDING_METHODS and embeddings is None:
                 raise KeyError(f'{src} has no {OBJ_IDS_KEY} / {OBJ_EMBED_KEY}: {method} needs embeddings')
             frame, values = instances_from_panoptic(
@@ -114,7 +174,9 @@ def track(
             )
             ids = associator.associate(frame)
             # 0 = no instance in memory; save_prediction writes the release's -1 for 'official'.
-            out = relabel(inst, values, ids.astype(inst.dtype), none_value=0)
+            # Relabelled in int64: new ids in the file's own type (uint8...) would wrap and collide.
+            out = relabel(inst.astype(ID_DTYPE), values, ids.astype(ID_DTYPE), none_value=0)
+            out = narrowest_lossless(out, inst.dtype)
             save_prediction(prediction_path(out_dir, info[scene_key], info['token']), sem, out, layout=layout)
             written += 1
     return written

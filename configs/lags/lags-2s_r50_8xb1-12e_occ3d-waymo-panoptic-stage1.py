@@ -13,5 +13,7 @@ model = {{_base_.waymo_model}}
 # EMA of weights and BN statistics, and SyncBN).
 randomness = dict(seed=3407, deterministic=False)
 env_cfg = dict(cudnn_benchmark=True)
-# The release trains the Waymo models in float32 (no bf16 autocast).
+# The release trains and evaluates the Waymo models in float32 (no bf16 autocast; TF32 matmuls).
 optim_wrapper = dict(type='OptimWrapper')
+val_cfg = dict(autocast=None)
+test_cfg = dict(autocast=None)

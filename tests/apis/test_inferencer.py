@@ -331,3 +331,44 @@ def test_frame_from_info_and_scene_order():
     assert frames[0]['images'] == {'CAM': '/root/b0.jpg'} and frames[0]['scene'] == 'B'
     with pytest.raises(FrameError, match="lacks 'timestamp'"):
         frame_from_info({'images': {}, 'ego2global': np.eye(4)})
+
+
+BASELINES = ('perframe', 'minvis', 'ctvis', 'lca', 'ab3dmot')
+
+
+@pytest.mark.parametrize('method', BASELINES)
+def test_association_baselines_are_served_as_tools_test_runs_them(method, world, frames):
+    """Every association-baseline config (``model.tracker`` a ``LaGSAssociator``) steps online and
+    gives ``tools/test.py``'s outputs (the config's test dataset, ``model.test_step``, the same seed);
+    the track table lists exactly the ids of ``pano_inst``, with their fused class, score and box."""
+    import os.path as osp
+
+    from mmdet3d.registry import DATASETS
+    from mmengine.dataset import pseudo_collate
+
+    from tests.conftest import REPO_ROOT
+
+    config = osp.join(REPO_ROOT, 'configs', 'baselines', f'{method}_lags-smoke_r18_synthetic.py')
+    torch.manual_seed(0)
+    stepper = LaGSInferencer(config, cfg_options=dict(SMALL_MODEL), seed=0)
+    online = [stepper.step(f) for f in frames]
+    cfg = copy.deepcopy(stepper.cfg.test_dataloader.dataset)
+    cfg.update(data_root=world + '/', ann_file=VAL_INFOS)
+    dataset = DATASETS.build(cfg)
+    model = stepper.model
+    state = copy.deepcopy(dict(vars(model.runtime_tracker)))
+    outside = torch.get_rng_state()
+    torch.manual_seed(0)
+    with torch.no_grad():
+        offline = [model.test_step(pseudo_collate([dataset[i]]))[0] for i in range(len(dataset))]
+    torch.set_rng_state(outside)
+    vars(model.runtime_tracker).update(state)
+    assert len(online) == len(offline) == 2 * N
+    for got, sample in zip(online, offline):
+        np.testing.assert_array_equal(got['pano_inst'], sample.pred_pano_inst.numpy())
+        np.testing.assert_array_equal(got['pano_sem'], sample.pred_pano_sem.numpy())
+        present = np.unique(got['pano_inst'][got['pano_inst'] > 0])
+        np.testing.assert_array_equal(np.sort(got['tracks']['id']), present)
+        tracks = got['tracks']
+        assert len(tracks['label']) == len(tracks['score']) == len(tracks['box']) == len(tracks['id'])
+    assert any(len(got['tracks']['id']) for got in online), 'no instance at all: the test would be vacuous'

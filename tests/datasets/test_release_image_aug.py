@@ -78,6 +78,18 @@ def test_antialiased_resize_is_the_triangle_filter():
     assert u8.dtype == np.uint8 and (u8 == 200).all()
 
 
+def test_antialiased_uint8_resize_rounds_half_to_even():
+    """torchvision's uint8 path: float32 interpolation, then torch.round (half to even). Output column 1
+    of a 2x downscale is (x1 + 3 x2 + 3 x3 + x4) / 8 = a / 2 for x = [0, a, a, 0, ...]: for a = 1, 3,
+    5, 7 that is 0.5, 1.5, 2.5, 3.5 -> 0, 2, 2, 4 (rounding half up would give 1, 2, 3, 4)."""
+    a = np.array([1, 3, 5, 7], np.uint8)
+    img = np.zeros((2, 8, 4), np.uint8)
+    img[:, 1:3] = a
+    out = resize_antialiased(img, (1, 4))
+    assert out.dtype == np.uint8
+    np.testing.assert_array_equal(out[0, 1], [0, 2, 2, 4])
+
+
 def test_crop_with_zero_fill_pads_outside_the_image():
     img = np.arange(12).reshape(3, 4, 1)
     out = crop_with_zero_fill(img, 1, 2, 3, 4)

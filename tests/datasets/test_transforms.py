@@ -270,3 +270,57 @@ def test_load_images_resize_to_stretches_and_scales_the_intrinsics(tmp_path):
     assert uv[1] / uv[2] == pytest.approx(6.0) and uv[0] / uv[2] == pytest.approx(10.0)
     with pytest.raises(ValueError, match=r'resize_to must be \(H, W\)'):
         LaGSLoadMultiViewImages(resize_to=(12,))
+
+
+# --- channel order: the network sees B, G, R, as in the release ---------------------------------
+#: The release's NormalizeImages (config/experiment/lags/data/*.yaml), channels B, G, R.
+RELEASE_MEAN_BGR = (103.53, 116.28, 123.675)
+RELEASE_STD_BGR = (57.375, 57.12, 58.395)
+#: Every model config that loads camera images.
+IMAGE_CONFIGS = sorted(
+    glob.glob(osp.join(osp.dirname(__file__), '..', '..', 'configs', 'lags', '*.py'))
+    + glob.glob(osp.join(osp.dirname(__file__), '..', '..', 'configs', 'baselines', '*.py'))
+)
+
+
+def _pipeline_step(pipeline, name):
+    (step,) = [dict(s) for s in pipeline if s['type'] == name]
+    return step
+
+
+@pytest.mark.parametrize('config', IMAGE_CONFIGS, ids=lambda p: osp.basename(p)[:-3])
+def test_network_sees_b_g_r_with_the_release_mean_std(config, tmp_path):
+    """A file whose pixels are R=200, G=100, B=50 (written by PIL, which knows nothing of mmcv's order)
+    through the config's own loader and data preprocessor: the first conv's input channel 0 is the
+    blue one, normalised by the release's blue mean / std. The former RGB convention
+    (``bgr_to_rgb=True`` with RGB mean / std) puts red in channel 0 and fails here."""
+    from mmdet3d.registry import MODELS, TRANSFORMS
+    from mmdet3d.structures import Det3DDataSample
+    from mmengine.config import Config
+    from PIL import Image
+
+    cfg = Config.fromfile(config)
+    rgb = (200, 100, 50)
+    steps = {}
+    for split in ('train_dataloader', 'test_dataloader'):
+        if split in cfg and 'pipeline' in cfg[split].dataset:
+            steps[split] = _pipeline_step(cfg[split].dataset.pipeline, 'LaGSLoadMultiViewImages')
+    assert steps, f'{config}: no image loader in the train / test pipelines'
+    assert all(s == next(iter(steps.values())) for s in steps.values()), (
+        f'{config}: train / test loaders differ'
+    )
+    load = TRANSFORMS.build(next(iter(steps.values())))
+    images = {}
+    for cam in load.camera_names:
+        path = str(tmp_path / f'{cam}.png')
+        Image.new('RGB', (8, 4), rgb).save(path)
+        images[cam] = dict(img_path=path, cam2img=np.eye(3), lidar2cam=np.eye(4))
+    results = load(dict(images=images, ego2global=np.eye(4), token='bgr'))
+    np.testing.assert_array_equal(results['img'][0, 0, 0], rgb[::-1])  # the loader yields B, G, R
+    img = torch.from_numpy(np.ascontiguousarray(results['img'].transpose(0, 3, 1, 2)))
+    preprocessor = MODELS.build(cfg.model.data_preprocessor)
+    out = preprocessor(dict(inputs=dict(img=[img]), data_samples=[Det3DDataSample()]))['inputs']['imgs']
+    expected = (torch.tensor(rgb[::-1], dtype=torch.float32) - torch.tensor(RELEASE_MEAN_BGR)) / torch.tensor(
+        RELEASE_STD_BGR
+    )
+    torch.testing.assert_close(out[0, :, :, 0, 0], expected.expand(len(load.camera_names), 3), rtol=0, atol=0)

@@ -283,8 +283,8 @@ def test_official_layout_files_score_like_ours_and_a_wrong_layout_is_named(tool,
     official, unmarked = tmp_path / 'official', tmp_path / 'unmarked'
     for seq, t, _, _, ps, pi, _ in frames:
         token = f'{seq}-{t:02d}'
-        # the release's files: [Z, Y, X], -1 = no instance
-        release_inst = np.where(pi == 0, -1, pi).astype(np.int64).T
+        # the release's files: [Z, Y, X], -1 = no instance, ids from 0 (our id k is its k - 1)
+        release_inst = np.where(pi == 0, -1, pi - 1).astype(np.int64).T
         _write_plain(
             prediction_path(official, seq, token), ps.astype(np.uint8).transpose(2, 1, 0), release_inst
         )
@@ -350,7 +350,7 @@ def test_official_files_are_returned_in_grid_order(tmp_path):
     sem = rng.integers(0, 18, (4, 3, 2)).astype(np.uint8)
     inst = rng.integers(0, 9, (4, 3, 2))
     path = tmp_path / 'official.npz'
-    _write_plain(path, sem.transpose(2, 1, 0), np.where(inst == 0, -1, inst).transpose(2, 1, 0))
+    _write_plain(path, sem.transpose(2, 1, 0), np.where(inst == 0, -1, inst - 1).transpose(2, 1, 0))
     for shape in ((4, 3, 2), None):
         loaded_sem, loaded_inst = load_prediction(path, shape, layout='official')
         np.testing.assert_array_equal(loaded_sem, sem)
@@ -370,11 +370,45 @@ def test_an_official_file_without_minus_one_is_refused(tmp_path):
     _write_plain(path, sem, inst)
     with pytest.raises(PredictionFileError, match=r'zeros\.npz: pano_inst has no -1 anywhere but 23 zeros'):
         load_prediction(path, (4, 3, 2), layout='official')
-    # the same file with the release's -1 reads back with 0 = no instance
+    # the same file with the release's -1 reads back with 0 = no instance and release id k as k + 1
     _write_plain(path, sem, np.where(inst == 0, -1, inst))
     np.testing.assert_array_equal(
-        load_prediction(path, (4, 3, 2), layout='official')[1], inst.transpose(2, 1, 0)
+        load_prediction(path, (4, 3, 2), layout='official')[1],
+        np.where(inst == 0, 0, inst + 1).transpose(2, 1, 0),
     )
+
+
+def test_official_track_id_zero_is_an_instance_and_round_trips(tmp_path):
+    """The release numbers tracks from 0 (-1 = none): its track 0 must stay an instance of its own,
+    distinct from "no instance" and from every other id, and a file read and written back in the
+    official layout is the same file."""
+    rng = np.random.default_rng(3)
+    sem = rng.integers(0, 18, (2, 3, 4)).astype(np.int64)  # stored [Z, Y, X]
+    release_inst = np.full((2, 3, 4), -1, np.int64)
+    release_inst[0, :2] = 0  # track 0: the first detection query of the scene
+    release_inst[1, 2] = 3
+    src = tmp_path / 'release' / 'scene-7' / 'tok-3.npz'
+    src.parent.mkdir(parents=True)
+    np.savez_compressed(src, pano_sem=sem, pano_inst=release_inst, sample_id='tok-3', sequence_id='scene-7')
+    grid = (4, 3, 2)
+    got_sem, got_inst = load_prediction(src, grid, layout='official')
+    # three distinct values: none, the release's track 0, its track 3 (each shifted by one)
+    np.testing.assert_array_equal(got_inst, (release_inst + 1).transpose(2, 1, 0))
+    assert set(np.unique(got_inst).tolist()) == {0, 1, 4}
+    assert int((got_inst == 1).sum()) == int((release_inst == 0).sum())
+    dst = tmp_path / 'ours' / 'scene-7' / 'tok-3.npz'
+    save_prediction(dst, got_sem, got_inst, layout='official')
+    with np.load(dst) as out, np.load(src) as ref:
+        assert sorted(out.files) == sorted(ref.files)
+        for key in ref.files:
+            np.testing.assert_array_equal(out[key], ref[key], err_msg=key)
+            assert out[key].dtype == ref[key].dtype, key
+    # ours round-trips through the official layout too
+    back_sem, back_inst = load_prediction(dst, grid, layout='official')
+    np.testing.assert_array_equal(back_inst, got_inst)
+    np.testing.assert_array_equal(back_sem, got_sem)
+    with pytest.raises(ValueError, match='negative ids'):
+        save_prediction(dst, got_sem, got_inst - 1, layout='official')
 
 
 def test_stored_shape_per_layout():

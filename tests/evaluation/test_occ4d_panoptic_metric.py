@@ -190,6 +190,8 @@ def test_save_dir_writes_the_offline_format(tmp_path):
 
 def test_save_layout_official_writes_the_releases_files(tmp_path):
     frames = random_frames(np.random.default_rng(6), num_sequences=1, num_frames=2)
+    for frame in frames:
+        frame[5].flat[0] = 1  # our first track id: the release's track 0
     metric = _metric(save_dir=str(tmp_path), save_layout='official')
     metric.process({}, _samples(frames, as_tensor=True))
     for seq, t, _, _, ps, pi, _ in frames:
@@ -197,7 +199,11 @@ def test_save_layout_official_writes_the_releases_files(tmp_path):
         raw = np.load(path)
         assert 'layout' not in raw.files  # the release's files carry no marker
         np.testing.assert_array_equal(raw['pano_sem'], ps.transpose(2, 1, 0))  # [Z, Y, X]
-        np.testing.assert_array_equal(raw['pano_inst'], np.where(pi == 0, -1, pi).transpose(2, 1, 0))
+        # the release's ids: -1 = none, numbered from 0 (our id k is its k - 1), int64
+        np.testing.assert_array_equal(raw['pano_inst'], np.where(pi == 0, -1, pi - 1).transpose(2, 1, 0))
+        assert raw['pano_sem'].dtype == raw['pano_inst'].dtype == np.int64
+        assert (raw['pano_inst'] == 0).any()  # our id 1 is the release's valid track 0
+        assert str(raw['sample_id']) == f'{seq}-tok{t}' and str(raw['sequence_id']) == str(seq)
         sem, inst = load_prediction(path, ps.shape, layout='official')
         np.testing.assert_array_equal(sem, ps)
         np.testing.assert_array_equal(inst, pi)

@@ -67,31 +67,54 @@ def test_reference_rotation_agrees_with_scipy():
     torch.testing.assert_close(rotation_by_conjugation(quat), torch.tensor(expected))
 
 
-def dense_reference(
-    means, scales, rotations, opacities, features, grid_min, voxel_size, grid_shape, cutoff=3.0
-):
-    """Eqs. (1)-(2) over all Gaussians x all voxel centres, float64, with the normalised PDF.
+def release_cubes(means, scales, grid_min, voxel_size, grid_shape, scale_multiplier=3.0, min_radius=1):
+    """(B, G, 3) centre voxels and (B, G) radii of the release's cubes, in float32 (aggregate.cu)."""
+    f32 = torch.float32
+    gmin, vsize = torch.tensor(grid_min, dtype=f32), torch.tensor(voxel_size, dtype=f32)
+    upper = torch.tensor(grid_shape) - 1
+    centre = torch.trunc((means.detach().to(f32) - gmin) / vsize).long().clamp(min=0)
+    centre = torch.minimum(centre, upper)
+    radius = torch.ceil((scales.detach().to(f32) * scale_multiplier / vsize).max(-1).values).long()
+    return centre, radius.clamp(min=min_radius)
 
-    The rotation comes from quaternion conjugation (checked against scipy below), the covariance is
-    inverted and its determinant taken numerically, so nothing is shared with the op's own algebra.
+
+def dense_reference(
+    means, scales, rotations, opacities, features, grid_min, voxel_size, grid_shape, cutoff=None, *,
+    scale_multiplier=3.0, min_radius=1, weight_eps=1e-8, opacity_threshold=0.0,
+):  # fmt: skip
+    """The release's splat over all Gaussians x all voxel centres, float64 (see the op's docstring).
+
+    Every voxel of a Gaussian's cube counts (optionally only those with ``q <= cutoff**2``), the
+    weight is the opacity times the normalised PDF, the feature average is 0 where the weight sum is
+    <= ``weight_eps``, Gaussians with opacity <= ``opacity_threshold`` are dropped. The rotation
+    comes from quaternion conjugation (checked against scipy below), the covariance is inverted and
+    its determinant taken numerically, so nothing is shared with the op's own algebra.
     """
     bsz = means.shape[0]
     idx = torch.stack(torch.meshgrid(*[torch.arange(n) for n in grid_shape], indexing='ij'), -1).reshape(
         -1, 3
     )
     centres = torch.tensor(grid_min, dtype=F64) + (idx.to(F64) + 0.5) * torch.tensor(voxel_size, dtype=F64)
+    cube_centre, cube_radius = release_cubes(
+        means, scales, grid_min, voxel_size, grid_shape, scale_multiplier, min_radius
+    )
     occs, feats = [], []
     for b in range(bsz):
         rot = rotation_by_conjugation(rotations[b])
         cov = rot @ torch.diag_embed(scales[b].square()) @ rot.transpose(1, 2)
         diff = centres[None] - means[b][:, None]  # (G, V, 3)
         maha = torch.einsum('gva,gab,gvb->gv', diff, torch.linalg.inv(cov), diff)
-        gauss = torch.exp(-0.5 * maha) * (maha <= cutoff**2)
+        in_cube = ((idx[None] - cube_centre[b][:, None]).abs() <= cube_radius[b][:, None, None]).all(-1)
+        reach = in_cube & (opacities[b] > opacity_threshold)[:, None]
+        if cutoff is not None:
+            reach = reach & (maha <= cutoff**2)
+        gauss = torch.exp(-0.5 * maha) * reach
         pdf = gauss / ((2 * math.pi) ** 1.5 * torch.linalg.det(cov).sqrt())[:, None]
         occ = 1 - torch.prod(1 - gauss, 0)
         weight = opacities[b][:, None] * pdf  # (G, V)
         numer, denom = weight.t() @ features[b], weight.sum(0)
-        avg = torch.where(denom[:, None] > 0, numer / torch.where(denom > 0, denom, 1.0)[:, None], 0.0)
+        valid = denom > weight_eps
+        avg = torch.where(valid[:, None], numer / torch.where(valid, denom, 1.0)[:, None], 0.0)
         occs.append(occ.view(grid_shape))
         feats.append((occ[:, None] * avg).t().reshape(-1, *grid_shape))
     return torch.stack(occs), torch.stack(feats)
@@ -119,9 +142,16 @@ def test_matches_dense_reference_float64():
     assert occ.dtype == F64 and feat.dtype == F64
     torch.testing.assert_close(occ, ref_occ, rtol=0, atol=1e-12)
     torch.testing.assert_close(feat, ref_feat, rtol=0, atol=1e-12)
-    # The case is not degenerate: many voxels reached, many not, truncation matters.
-    reached = ref_occ > 0
-    assert 0.2 < reached.double().mean() < 0.95
+    # The case is not degenerate: the cubes' tails beyond 3 sigma matter.
+    cut_occ, _ = dense_reference(*inputs, GRID_MIN, VOXEL, SHAPE, cutoff=3.0)
+    assert (ref_occ - cut_occ).abs().max() > 1e-3
+    # On a larger grid many voxels are reached by no cube.
+    big = tuple(3 * n for n in SHAPE)
+    occ, feat = gaussian_splat(*inputs, GRID_MIN, VOXEL, big)
+    ref_occ, ref_feat = dense_reference(*inputs, GRID_MIN, VOXEL, big)
+    torch.testing.assert_close(occ, ref_occ, rtol=0, atol=1e-12)
+    torch.testing.assert_close(feat, ref_feat, rtol=0, atol=1e-12)
+    assert 0.05 < (ref_occ > 0).double().mean() < 0.95
 
 
 def test_cutoff_changes_the_result_like_the_reference():
@@ -222,24 +252,62 @@ def test_zero_gaussians():
     assert inputs[4].grad.shape == (2, 0, 4)
 
 
-def test_zero_opacity_keeps_occupancy_and_zeroes_features():
+def test_zero_opacity_gaussians_are_dropped():
+    """The release removes opacity-0 Gaussians before the splat: no weight and no occupancy."""
     inputs = random_gaussians(1, 6, 3, seed=10)
     inputs[3] = torch.zeros_like(inputs[3])
     leaves = [t.clone().requires_grad_() for t in inputs]
     occ, feat = gaussian_splat(*leaves, GRID_MIN, VOXEL, SHAPE)
-    ref_occ, _ = dense_reference(*inputs, GRID_MIN, VOXEL, SHAPE)
-    torch.testing.assert_close(occ, ref_occ, rtol=0, atol=1e-12)  # eq. (1) has no opacity
-    assert ref_occ.max() > 0.5 and feat.abs().max() == 0
+    assert occ.abs().max() == 0 and feat.abs().max() == 0
     (occ.sum() + feat.sum()).backward()
     assert all(torch.isfinite(t.grad).all() for t in leaves)
+    # opacity_threshold below 0 keeps them: occupancy per eq. (1) (no opacity in it), weight 0 -> feat 0.
+    occ, feat = gaussian_splat(*inputs, GRID_MIN, VOXEL, SHAPE, opacity_threshold=-1.0)
+    ref_occ, _ = dense_reference(*inputs, GRID_MIN, VOXEL, SHAPE, opacity_threshold=-1.0)
+    torch.testing.assert_close(occ, ref_occ, rtol=0, atol=1e-12)
+    assert ref_occ.max() > 0.5 and feat.abs().max() == 0
+    # Only the opacity-0 Gaussian of a mixed set is dropped (the threshold is strict: > 0 kept).
+    inputs = random_gaussians(1, 6, 3, seed=10)
+    inputs[3][0, 2] = 0.0
+    kept = [t[:, [0, 1, 3, 4, 5]] for t in inputs]
+    for a, b in zip(
+        gaussian_splat(*inputs, GRID_MIN, VOXEL, SHAPE), gaussian_splat(*kept, GRID_MIN, VOXEL, SHAPE)
+    ):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
 
 
-def test_unreached_voxels_are_zero_and_truncation_is_exact():
-    # One axis-aligned Gaussian centred on a voxel centre: the reached voxels are exactly those
-    # with sum_a (d_a / s_a)^2 <= 9, computed by hand here.
-    centre_idx = torch.tensor([3, 2, 2])
-    mean = torch.tensor(GRID_MIN, dtype=F64) + (centre_idx + 0.5) * torch.tensor(VOXEL, dtype=F64)
+def test_features_are_zero_where_the_weight_sum_is_below_eps():
+    """A voxel reached only by a low-opacity Gaussian: occupancy ~1, features 0 (release eps 1e-8)."""
+    mean = torch.tensor(GRID_MIN, dtype=F64) + (torch.tensor([3, 2, 2]) + 0.5) * torch.tensor(
+        VOXEL, dtype=F64
+    )
     scales = torch.tensor([0.25, 0.2, 0.3], dtype=F64)
+    # weight at the centre voxel: alpha (2 pi)^-1.5 / (s_x s_y s_z) = alpha * 4.2: below 1e-8 for 2e-9
+    inputs = [
+        mean.view(1, 1, 3), scales.view(1, 1, 3), torch.tensor([[[1.0, 0.0, 0.0, 0.0]]], dtype=F64),
+        torch.tensor([[2e-9]], dtype=F64), torch.tensor([[[1.5, -2.0]]], dtype=F64),
+    ]  # fmt: skip
+    occ, feat, stats = gaussian_splat(*inputs, GRID_MIN, VOXEL, SHAPE, return_stats=True)
+    assert occ[0, 3, 2, 2] == pytest.approx(1.0) and feat.abs().max() == 0
+    assert 0 < stats.weight_sum.max() <= 1e-8 and stats.features_ungated.abs().max() == 0
+    occ0, feat0 = gaussian_splat(*inputs, GRID_MIN, VOXEL, SHAPE, weight_eps=0.0)
+    torch.testing.assert_close(occ0, occ, rtol=0, atol=0)
+    expected = torch.where(occ > 0, occ, 0.0).unsqueeze(1) * inputs[4].view(1, 2, 1, 1, 1)
+    torch.testing.assert_close(feat0, expected, rtol=1e-12, atol=0)
+    # Gradients are zero through the gated-off average (and finite).
+    leaves = [t.clone().requires_grad_() for t in inputs]
+    gaussian_splat(*leaves, GRID_MIN, VOXEL, SHAPE)[1].sum().backward()
+    assert leaves[4].grad.abs().max() == 0 and leaves[3].grad.abs().max() == 0
+
+
+def test_every_cube_voxel_counts_beyond_three_sigma():
+    """The release's neighbourhood: every voxel of the cube [c - r, c + r]^3 gets the Gaussian's
+    full contribution, also the tail voxels beyond 3 sigma (the former q <= 9 cutoff dropped them);
+    voxels outside the cube get nothing."""
+    centre_idx = torch.tensor([3, 2, 2])
+    shape = (10, 8, 7)  # larger than the cube (7 voxels a side)
+    mean = torch.tensor(GRID_MIN, dtype=F64) + (centre_idx + 0.5) * torch.tensor(VOXEL, dtype=F64)
+    scales = torch.tensor([0.25, 0.2, 0.3], dtype=F64)  # r = ceil(max(0.75/0.3, 0.6/0.25, 0.9/0.35)) = 3
     inputs = [
         mean.view(1, 1, 3),
         scales.view(1, 1, 3),
@@ -247,17 +315,27 @@ def test_unreached_voxels_are_zero_and_truncation_is_exact():
         torch.tensor([[0.7]], dtype=F64),
         torch.tensor([[[1.5, -2.0]]], dtype=F64),
     ]
-    occ, feat = gaussian_splat(*inputs, GRID_MIN, VOXEL, SHAPE)
-    idx = torch.stack(torch.meshgrid(*[torch.arange(n) for n in SHAPE], indexing='ij'), -1)
+    occ, feat, stats = gaussian_splat(*inputs, GRID_MIN, VOXEL, shape, return_stats=True)
+    assert stats.radius.tolist() == [[3]] and stats.centre.tolist() == [[[3, 2, 2]]]
+    idx = torch.stack(torch.meshgrid(*[torch.arange(n) for n in shape], indexing='ij'), -1)
     d = (idx - centre_idx).to(F64) * torch.tensor(VOXEL, dtype=F64) / scales
     maha = d.square().sum(-1)
-    inside = maha <= 9.0
-    assert 5 < inside.sum() < inside.numel()
-    expected_occ = torch.exp(-0.5 * maha) * inside
+    in_cube = ((idx - centre_idx).abs() <= 3).all(-1)
+    tail = in_cube & (maha > 9.0)
+    assert tail.sum() > 10 and (~in_cube).any()
+    expected_occ = torch.exp(-0.5 * maha) * in_cube
     torch.testing.assert_close(occ[0], expected_occ, rtol=0, atol=1e-14)
-    # A single Gaussian: the weighted average is its own feature, times the occupancy.
-    torch.testing.assert_close(feat[0], expected_occ * torch.tensor([1.5, -2.0], dtype=F64).view(2, 1, 1, 1))
-    assert occ[0][~inside].abs().max() == 0 and feat[0][:, ~inside].abs().max() == 0
+    assert (occ[0][tail] > 0).all()  # beyond 3 sigma, inside the cube: counted
+    # One Gaussian: the weighted average is its own feature (where its weight > 1e-8), times occ.
+    weight = 0.7 * (2 * math.pi) ** -1.5 / scales.prod() * expected_occ
+    gated = torch.where(weight > 1e-8, expected_occ, 0.0)
+    torch.testing.assert_close(feat[0], gated * torch.tensor([1.5, -2.0], dtype=F64).view(2, 1, 1, 1))
+    torch.testing.assert_close(stats.weight_sum[0], weight, rtol=1e-12, atol=0)
+    torch.testing.assert_close(stats.density[0], expected_occ, rtol=1e-12, atol=0)
+    assert occ[0][~in_cube].abs().max() == 0 and feat[0][:, ~in_cube].abs().max() == 0
+    # The former behaviour, a q <= 9 cutoff, survives as an option: it drops exactly the tail.
+    occ3, _ = gaussian_splat(*inputs, GRID_MIN, VOXEL, shape, cutoff=3.0)
+    torch.testing.assert_close(occ3[0], expected_occ * (maha <= 9.0), rtol=0, atol=1e-14)
 
 
 def test_tight_footprint_is_the_ellipsoid_bounding_box():
@@ -295,21 +373,42 @@ def test_gaussian_precision_inverts_the_covariance():
     torch.testing.assert_close(cov_diag, torch.diagonal(cov, dim1=-2, dim2=-1))
 
 
-def test_cube_footprint_is_the_largest_scale_cube():
+def test_cube_footprint_is_the_release_cube():
     grid_min = torch.zeros(3, dtype=F64)
     voxel = torch.full((3,), 0.5, dtype=F64)
     mean = torch.tensor([[5.25, 5.25, 5.25]], dtype=F64)  # centre of voxel (10, 10, 10)
+    grid = (40,) * 3
     # radius ceil(3 * 0.4 / 0.5) = 3 voxels on every axis, whatever the other scales.
-    lo, size = cube_footprint(
-        mean, torch.tensor([[0.4, 0.1, 0.05]], dtype=F64), grid_min, voxel, (40,) * 3, 3.0
+    lo, size, centre, radius = cube_footprint(
+        mean, torch.tensor([[0.4, 0.1, 0.05]], dtype=F64), grid_min, voxel, grid
     )
     assert lo.tolist() == [[7, 7, 7]] and size.tolist() == [[7, 7, 7]]
-    # Clipped at the border (x), empty when wholly outside (z).
-    lo, size = cube_footprint(
-        torch.tensor([[0.3, 5.25, -9.0]], dtype=F64), torch.tensor([[0.4, 0.4, 0.4]], dtype=F64),
-        grid_min, voxel, (40,) * 3, 3.0,
+    assert centre.tolist() == [[10, 10, 10]] and radius.tolist() == [3]
+    # min_radius 1 for a tiny Gaussian; scale_multiplier and min_radius are options.
+    tiny = torch.tensor([[0.01, 0.01, 0.01]], dtype=F64)
+    assert cube_footprint(mean, tiny, grid_min, voxel, grid)[3].tolist() == [1]
+    assert cube_footprint(mean, tiny, grid_min, voxel, grid, min_radius=2)[3].tolist() == [2]
+    assert cube_footprint(mean, tiny * 40, grid_min, voxel, grid, scale_multiplier=1.0)[3].tolist() == [1]
+    # Outside the grid: the centre is truncated, then clamped to the boundary voxel (not dropped);
+    # the cube is clipped at the border.
+    lo, size, centre, _ = cube_footprint(
+        torch.tensor([[0.3, 5.25, -9.0], [-0.4, 25.0, 19.9]], dtype=F64),
+        torch.full((2, 3), 0.4, dtype=F64), grid_min, voxel, grid,
     )  # fmt: skip
-    assert lo[0, 0] == 0 and size[0, 0] == 4 and size[0, 2] == 0
+    assert centre.tolist() == [[0, 10, 0], [0, 39, 39]]
+    assert lo.tolist() == [[0, 7, 0], [0, 36, 36]] and size.tolist() == [[4, 7, 4], [4, 4, 4]]
+
+
+def test_cube_radius_is_computed_in_float32():
+    """A 0.4 m scale at 0.4 m voxels: 0.4 * 3 / 0.4 is 3 in float32 (radius 3), 3.0000000447 in
+    float64 on the same float32 values (radius 4); the release computes in float32, so do we."""
+    voxel32 = torch.full((3,), 0.4, dtype=torch.float32)
+    for dtype in (torch.float32, F64):
+        scales = torch.full((1, 3), 0.4, dtype=torch.float32).to(dtype)
+        found = cube_footprint(torch.zeros(1, 3, dtype=dtype), scales, -4 * voxel32, voxel32, (20,) * 3)
+        assert found[3].tolist() == [3], dtype
+    s64 = float(torch.tensor(0.4, dtype=torch.float32))
+    assert math.ceil(s64 * 3.0 / 0.4) == 4  # float64 arithmetic would give 4
 
 
 @pytest.mark.parametrize(
@@ -338,6 +437,10 @@ def test_bad_grid_raises():
         gaussian_splat(*inputs, GRID_MIN, (0.3, 0.0, 0.3), SHAPE)
     with pytest.raises(ValueError, match='cutoff'):
         gaussian_splat(*inputs, GRID_MIN, VOXEL, SHAPE, cutoff=0.0)
+    bad_options = dict(scale_multiplier=0.0, min_radius=1.5, weight_eps=-1e-8, opacity_threshold=float('nan'))
+    for name, bad in bad_options.items():
+        with pytest.raises(ValueError, match=name):
+            gaussian_splat(*inputs, GRID_MIN, VOXEL, SHAPE, **{name: bad})
 
 
 # ---------------------------------------------------------------- value checks (issue 17, item 4)
@@ -431,15 +534,17 @@ def test_min_scale_is_the_measured_threshold(dtype, monkeypatch):
     assert finite
     assert occ == pytest.approx(1.0, abs=1e-6) and feat == pytest.approx([1.5, -2.0], rel=1e-6)
     # The finding behind the bound: without the check, the gradients turn non-finite just below
-    # finfo.max ** (-1/6) (3.785e-7 m in float32, 4.21e-52 m in float64): alpha / (s_x s_y s_z)**2
-    # of the weight's backward overflows.
-    limit = torch.finfo(dtype).max ** (-1 / 6)
+    # (c / finfo.max) ** (1/6), c = (2 pi)^-1.5 (2.39e-7 m in float32, 2.66e-52 m in float64):
+    # c alpha / (s_x s_y s_z)**2 of the weight's backward overflows.
+    limit = (gs_module.PDF_NORMALISER / torch.finfo(dtype).max) ** (1 / 6)
     assert limit < bound <= 10 * limit
     monkeypatch.setitem(gs_module.MIN_SCALE, dtype, 0.0)
     assert run_single_gaussian(limit * 1.02, dtype)[2]
     assert not run_single_gaussian(limit * 0.98, dtype)[2]
-    # ... and far below, even the forward fails: zero occupancy at the Gaussian's own centre.
-    assert run_single_gaussian(limit * 1e-14 if dtype == torch.float32 else 1e-160, dtype)[0] == 0.0
+    # ... and far below, even the forward fails: 1 / s**2 overflows, so the occupancy at the
+    # Gaussian's own centre is not 1 (NaN or 0, depending on the engine's order of inf * 0).
+    far_below = run_single_gaussian(limit * 1e-14 if dtype == torch.float32 else 1e-160, dtype)[0]
+    assert not far_below > 0.5
 
 
 def test_model_configs_stay_above_the_checks():

@@ -9,11 +9,19 @@ import torch
 
 from lags.ops import gaussian_splat
 from lags.ops.cpu_kernels import BACKEND_ENV, load_splat_kernel, resolve_backend
-from lags.ops.gaussian_splat import cube_footprint, gaussian_precision, splat_with_footprints, tight_footprint
+from lags.ops.gaussian_splat import (
+    cube_footprint,
+    gaussian_precision,
+    pdf_weight_scale,
+    splat_footprints,
+    splat_with_footprints,
+    tight_footprint,
+)
 
 from .test_gaussian_splat import GRID_MIN, SHAPE, VOXEL, dense_reference, random_gaussians
 
 F64 = torch.float64
+ISO_VOXEL = (0.3, 0.3, 0.3)
 # lags.ops re-exports the function under the module's name, hence import_module.
 splat_module = importlib.import_module('lags.ops.gaussian_splat')
 kernels_module = importlib.import_module('lags.ops.cpu_kernels')
@@ -30,20 +38,21 @@ def _outputs_and_grads(fn, inputs, seed=0):
     return (occ.detach(), feat.detach(), *grads)
 
 
-def _splat_with_boxes(cube, box_scan, backend):
-    """A splat over tight boxes, or over GaussianFormer-2's cubes, through splat_with_footprints."""
+def _splat_with_boxes(cube, box_scan, backend, cutoff=3.0):
+    """A splat with a cutoff over the ellipsoid's tight boxes, or over the release's cubes,
+    through splat_with_footprints (the isotropic-voxel grid: there the cube holds the ellipsoid)."""
 
     def fn(means, scales, rotations, opacities, features):
-        gmin, vsize = torch.tensor(GRID_MIN, dtype=F64), torch.tensor(VOXEL, dtype=F64)
+        gmin, vsize = torch.tensor(GRID_MIN, dtype=F64), torch.tensor(ISO_VOXEL, dtype=F64)
         precision, cov_diag = gaussian_precision(scales, rotations)
         with torch.no_grad():
             if cube:
-                lo, size = cube_footprint(means, scales, gmin, vsize, SHAPE, 3.0)
+                lo, size = cube_footprint(means, scales, gmin, vsize, SHAPE)[:2]
             else:
-                lo, size = tight_footprint(means, cov_diag, gmin, vsize, SHAPE, 3.0)
+                lo, size = tight_footprint(means, cov_diag, gmin, vsize, SHAPE, cutoff)
         return splat_with_footprints(
-            means, precision, opacities / scales.prod(-1), features, lo, size, gmin, vsize, SHAPE, 3.0,
-            box_scan=box_scan, backend=backend,
+            means, precision, pdf_weight_scale(opacities, scales), features, lo, size, gmin, vsize, SHAPE,
+            cutoff, box_scan=box_scan, backend=backend,
         )  # fmt: skip
 
     return fn
@@ -72,12 +81,50 @@ def test_fused_kernel_equals_torch_engine_and_reference(channels):
 @pytest.mark.parametrize('backend', ['torch', 'cpp'])
 @pytest.mark.parametrize('cube', [False, True])
 def test_box_scan_equals_column_intervals(backend, cube):
-    """Testing every voxel of a box (tight or cube) selects exactly the pairs of the column solve."""
+    """With a cutoff, testing every voxel of a box (tight or cube) selects exactly the pairs of the
+    column solve (isotropic voxels: the cube of radius ceil(3 s_max / voxel) holds the 3-sigma
+    ellipsoid, also for a Gaussian outside the grid)."""
     inputs = random_gaussians(1, 12, 3, seed=21)
     columns = _outputs_and_grads(_splat_with_boxes(cube=False, box_scan=False, backend=backend), inputs)
     scanned = _outputs_and_grads(_splat_with_boxes(cube=cube, box_scan=True, backend=backend), inputs)
     for a, b in zip(columns, scanned):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize('backend', ['torch', 'cpp'])
+def test_cutoff_inside_the_cube_solves_columns_clipped_to_the_cube(backend):
+    """cutoff with anisotropic voxels, where the release's cube (radius from max_a s_a / voxel_a)
+    can cut the ellipsoid: the column solve (clipped to the box) equals a scan of the cube."""
+    inputs = random_gaussians(1, 12, 3, seed=27)
+    # Gaussian 0: long along its x axis (radius from 3 * 0.9 / 0.3 = 9 voxels), turned 90 degrees
+    # about z, so it spans 3 * 0.9 / 0.25 = 10.8 voxels along y: the cube cuts it.
+    inputs[0][0, 0] = torch.tensor([1.0, 1.5, 1.0], dtype=F64)
+    inputs[1][0, 0] = torch.tensor([0.9, 0.1, 0.1], dtype=F64)
+    inputs[2][0, 0] = torch.tensor([1.0, 0.0, 0.0, 1.0], dtype=F64)
+    shape = (14, 26, 10)
+    gmin, vsize = torch.tensor(GRID_MIN, dtype=F64), torch.tensor(VOXEL, dtype=F64)
+
+    def scan(means, scales, rotations, opacities, features):
+        precision, cov_diag = gaussian_precision(scales, rotations)
+        lo, size = splat_footprints(means, scales, cov_diag, opacities, gmin, vsize, shape)[:2]
+        return splat_with_footprints(
+            means, precision, pdf_weight_scale(opacities, scales), features, lo, size, gmin, vsize, shape,
+            3.0, box_scan=True, backend=backend,
+        )  # fmt: skip
+
+    ours = _outputs_and_grads(
+        lambda *a: gaussian_splat(*a, GRID_MIN, VOXEL, shape, 3.0, backend=backend), inputs
+    )
+    for a, b in zip(ours, _outputs_and_grads(scan, inputs)):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    reference = _outputs_and_grads(lambda *a: dense_reference(*a, GRID_MIN, VOXEL, shape, 3.0), inputs)
+    for a, b in zip(ours, reference):
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-10)
+    # the cube does cut some ellipsoid here (else the test would not test the clipping)
+    _, cov_diag = gaussian_precision(inputs[1], inputs[2])
+    tight = tight_footprint(inputs[0], cov_diag, gmin, vsize, shape, 3.0)[1].prod(-1)
+    cubes = splat_footprints(inputs[0], inputs[1], cov_diag, inputs[3], gmin, vsize, shape, 3.0)[1].prod(-1)
+    assert (cubes < tight).any()
 
 
 def test_fused_kernel_threads_agree():

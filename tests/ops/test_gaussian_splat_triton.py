@@ -19,7 +19,13 @@ import torch
 
 from lags.ops import gaussian_splat
 from lags.ops.cpu_kernels import BACKEND_ENV
-from lags.ops.gaussian_splat import gaussian_precision, splat_with_footprints, tight_footprint
+from lags.ops.gaussian_splat import (
+    gaussian_precision,
+    pdf_weight_scale,
+    splat_footprints,
+    splat_with_footprints,
+    tight_footprint,
+)
 from tests.conftest import REPO_ROOT
 
 from .test_gaussian_splat import GRID_MIN, SHAPE, VOXEL, dense_reference, random_gaussians
@@ -56,7 +62,7 @@ def test_kernels_run_in_the_interpreter():
 def _triton(brick=None):
     """gaussian_splat's computation on the Triton engine, with an optional brick shape."""
 
-    def fn(means, scales, rotations, opacities, features, grid_min, voxel_size, grid_shape, cutoff=3.0):
+    def fn(means, scales, rotations, opacities, features, grid_min, voxel_size, grid_shape, cutoff=None):
         if brick is None:
             return gaussian_splat(
                 means, scales, rotations, opacities, features, grid_min, voxel_size, grid_shape, cutoff,
@@ -66,11 +72,13 @@ def _triton(brick=None):
         gmin, vsize = torch.tensor(grid_min, dtype=dtype), torch.tensor(voxel_size, dtype=dtype)
         precision, cov_diag = gaussian_precision(scales, rotations)
         with torch.no_grad():
-            lo, size = tight_footprint(means, cov_diag, gmin, vsize, grid_shape, cutoff)
+            lo, size = splat_footprints(means, scales, cov_diag, opacities, gmin, vsize, grid_shape, cutoff)[
+                :2
+            ]
+        weight_scale = pdf_weight_scale(opacities, scales)
         return triton_engine.splat_triton(
-            means, precision, opacities / scales.prod(-1), features, lo, size, gmin, vsize, grid_shape,
-            cutoff, brick=brick,
-        )  # fmt: skip
+            means, precision, weight_scale, features, lo, size, gmin, vsize, grid_shape, cutoff, brick=brick,
+        )[:2]  # fmt: skip
 
     return fn
 
@@ -96,8 +104,8 @@ NAMES = ('occ', 'feat', 'means', 'scales', 'rotations', 'opacities', 'features')
 def _degenerate_inputs(bsz, num, channels, seed):
     """Random Gaussians plus one wholly outside the grid, zero opacities and a mean on a voxel centre."""
     inputs = random_gaussians(bsz, num, channels, seed=seed)
-    inputs[0][0, 0] = torch.tensor([-3.0, 5.0, 9.0], dtype=F64)  # touches no voxel
-    inputs[3][0, 1:3] = 0.0  # zero opacity: occupancy only
+    inputs[0][0, 0] = torch.tensor([-3.0, 5.0, 9.0], dtype=F64)  # cube at the clamped corner voxel
+    inputs[3][0, 1:3] = 0.0  # zero opacity: dropped
     centre = torch.tensor(GRID_MIN, dtype=F64) + (
         torch.tensor([3.0, 2.0, 2.0], dtype=F64) + 0.5
     ) * torch.tensor(VOXEL, dtype=F64)
@@ -122,7 +130,7 @@ def test_matches_torch_engine_and_dense_reference_float64(brick, channels):
         torch.testing.assert_close(a, ref, rtol=1e-8, atol=1e-10, msg=f'{name}: triton vs dense reference')
         assert ref.abs().max() > 1e-3, name  # nothing trivially zero
     occ = reference[0]
-    assert (occ == 0).any() and (occ == 1).any()  # unreached voxels and the exact zero factor are present
+    assert (occ == 1).any()  # the exact zero factor is present (unreached voxels: the test below)
 
 
 @interpreted
@@ -130,9 +138,32 @@ def test_zero_opacity_and_unreached_voxels():
     inputs = random_gaussians(1, 6, 3, seed=31)
     inputs[3].zero_()
     occ, feat = gaussian_splat(*inputs, GRID_MIN, VOXEL, SHAPE, backend='triton')
-    ref_occ, _ = dense_reference(*inputs, GRID_MIN, VOXEL, SHAPE)
+    assert torch.equal(occ, torch.zeros_like(occ)) and torch.equal(feat, torch.zeros_like(feat))  # dropped
+    big = tuple(3 * n for n in SHAPE)  # kept (threshold below 0): occupancy only; unreached voxels
+    occ, feat = gaussian_splat(*inputs, GRID_MIN, VOXEL, big, backend='triton', opacity_threshold=-1.0)
+    ref_occ, _ = dense_reference(*inputs, GRID_MIN, VOXEL, big, opacity_threshold=-1.0)
     torch.testing.assert_close(occ, ref_occ, rtol=0, atol=1e-12)
     assert (occ == 0).any() and (occ > 0).any() and torch.equal(feat, torch.zeros_like(feat))
+
+
+@interpreted
+@pytest.mark.parametrize('cutoff', [None, 2.0])
+def test_cutoff_option_matches_the_reference(cutoff):
+    inputs = _degenerate_inputs(1, 8, 3, seed=40)
+    ours = _outputs_and_grads(lambda *a: _triton(SMALL_BRICK)(*a, cutoff=cutoff), inputs)
+    reference = _outputs_and_grads(lambda *a: dense_reference(*a, cutoff=cutoff), inputs)
+    for name, a, ref in zip(NAMES, ours, reference):
+        torch.testing.assert_close(a, ref, rtol=1e-8, atol=1e-10, msg=f'{name}: cutoff {cutoff}')
+
+
+@interpreted
+@pytest.mark.parametrize('dtype', [torch.float64, torch.float32])
+def test_release_splat_fixture(dtype):
+    """The release's splat fixture (tests/parity/test_splat.py's checks) on the Triton engine."""
+    from tests.parity.official import Fixture
+    from tests.parity.test_splat import STAGE, check_volumes
+
+    check_volumes(Fixture(STAGE), dtype, 'triton')
 
 
 @interpreted
@@ -257,7 +288,7 @@ def test_box_scan_argument_gives_the_same_result():
     args = (
         inputs[0],
         precision,
-        inputs[3] / inputs[1].prod(-1),
+        pdf_weight_scale(inputs[3], inputs[1]),
         inputs[4],
         lo,
         size,

@@ -50,14 +50,15 @@ def test_camera_vector_matches_fixture():
 
 
 def test_camera_vector_through_cam2img_and_augmentation():
-    """The same vector from a 3x3 original intrinsic and a resize+crop ``img_aug_matrix``."""
+    """The same vector from a 3x3 original intrinsic and a resize+crop ``img_aug_matrix`` (the
+    pipeline's depth-scaled form: the translation in column 2, ``K' = img_aug_matrix @ K``)."""
     fixture = Fixture(STAGE)
     augmented = fixture.input('intrinsic_4x4')
     # Resize by 1/2, then crop 3 columns and 7 rows: u' = u / 2 - 3, v' = v / 2 - 7.
     scale, shift = 0.5, torch.tensor([-3.0, -7.0], dtype=torch.float64)
     aug = torch.eye(4, dtype=torch.float64).expand_as(augmented).clone()
     aug[..., 0, 0] = aug[..., 1, 1] = scale
-    aug[..., :2, 3] = shift
+    aug[..., :2, 2] = shift
     original = augmented[..., :3, :3].clone()
     original[..., :2, :] = augmented[..., :2, :3] / scale
     original[..., :2, 2] = (augmented[..., :2, 2] - shift) / scale

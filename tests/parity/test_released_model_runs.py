@@ -86,10 +86,15 @@ def test_clip_training_reaches_every_released_block(model):
 def test_sequential_tracking_inference_runs_the_released_refiner(model):
     model.eval()
     tracker, fusion = model.runtime_tracker, model.panoptic_fusion_head
-    saved = tracker.birth_score_thr, tracker.output_score_thr, tracker.track_score_thr, fusion.score_thr
-    tracker.birth_score_thr = tracker.output_score_thr = tracker.track_score_thr = fusion.score_thr = -1.0
+    names = ('birth_score_thr', 'output_score_thr', 'track_score_thr', 'record_score_thr')
+    saved = [getattr(tracker, n) for n in names], fusion.score_thr
+    # Random weights give arbitrary scores: every slot is recorded, born and reported, so that the
+    # bookkeeping (not chance) decides what the second frame sees.
+    for n in names:
+        setattr(tracker, n, -1.0)
+    fusion.score_thr = -1.0
     try:
-        ids = []
+        carried, seen = set(), set()
         with torch.no_grad():
             for t in range(2):
                 img, sample = _frame(model, t, t == 0)
@@ -98,7 +103,14 @@ def test_sequential_tracking_inference_runs_the_released_refiner(model):
                 )
                 out = model(data['inputs'], data['data_samples'], mode='predict')[0]
                 assert out.pred_pano_sem.shape == tuple(model.grid.shape)
-                ids.append(set(out.pred_pano_inst.unique().tolist()) - {0})
-        assert ids[0] and ids[0] & ids[1]  # tracks carried over to the second frame
+                if t == 0:
+                    assert set(out.pred_pano_inst.unique().tolist()) - {0}, 'frame 0 paints no instance'
+                    carried = set(tracker.tracks.ids.tolist())
+                else:
+                    seen = set(tracker.tracks.ids.tolist())
+        # the tracks of frame 0 were carried into frame 1's slots (and kept, all being active)
+        assert carried and carried <= seen, (carried, seen)
     finally:
-        tracker.birth_score_thr, tracker.output_score_thr, tracker.track_score_thr, fusion.score_thr = saved
+        for n, v in zip(names, saved[0]):
+            setattr(tracker, n, v)
+        fusion.score_thr = saved[1]

@@ -156,7 +156,7 @@ def test_released_refiner_on_track_instances_matches_fixture(dtype):
     motion = fixture.npz['output:cache_motion_predictions']
     torch.testing.assert_close(
         out.future_motion.double(),
-        torch.from_numpy(motion[..., :2]),
+        torch.from_numpy(motion),
         rtol=rtol,
         atol=atol_scale * abs(motion).max(),
     )

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from lags.evaluation.functional import load_prediction, prediction_path
-from lags.evaluation.functional.prediction_io import save_prediction
+from lags.evaluation.functional.prediction_io import save_prediction, to_official_ids
 from tests.conftest import PYTHON, REPO_ROOT, run_cli
 
 
@@ -135,13 +135,12 @@ def test_per_frame_does_not(dataset):
 
 
 def test_official_layout_in_and_out(dataset):
-    # the same predictions in the official layout ([Z, Y, X], -1 = no instance)
+    # the same predictions in the official layout ([Z, Y, X], -1 = no instance, release id = ours - 1)
     infos = mmengine.load(dataset / 'infos.pkl')['data_list']
     for info in infos:
         sem, inst = load_prediction(
             prediction_path(dataset / 'pred', info['scene_token'], info['token']), layout='ours'
         )
-        inst = np.where(inst > 0, inst, -1)
         save_prediction(
             prediction_path(dataset / 'pred_official', info['scene_token'], info['token']),
             sem,
@@ -176,22 +175,25 @@ def test_official_layout_in_and_out(dataset):
     assert inst0.min() == 0 and len(np.unique(inst0[inst0 > 0])) == 2
     with np.load(prediction_path(out, 'scene0', 's0f0')) as data:
         assert data['pano_sem'].shape == SHAPE[::-1] and 'layout' not in data.files
-        assert data['pano_inst'].min() == -1 and not (data['pano_inst'] == 0).any()  # -1 = no instance
+        assert data['pano_inst'].min() == -1  # -1 = no instance; the release's ids start at 0
+        np.testing.assert_array_equal(data['pano_inst'], to_official_ids(inst0).transpose(2, 1, 0))
 
 
 def test_official_writer_round_trip(tmp_path):
     rng = np.random.default_rng(1)
     sem = rng.integers(0, 18, (3, 4, 5)).astype(np.uint8)
-    inst = rng.integers(-1, 4, (3, 4, 5)).astype(np.int32)
+    inst = rng.integers(0, 4, (3, 4, 5)).astype(np.int32)  # ours: 0 = no instance
     path = tmp_path / 'a.npz'
     save_prediction(path, sem, inst, layout='official')
     with np.load(path) as data:
         np.testing.assert_array_equal(data['pano_sem'], sem.transpose(2, 1, 0))
-    with np.load(path) as data:  # the release marks no instance with -1, never 0
-        np.testing.assert_array_equal(data['pano_inst'], np.where(inst == 0, -1, inst).transpose(2, 1, 0))
+    with np.load(path) as data:  # the release marks no instance with -1 and numbers tracks from 0
+        np.testing.assert_array_equal(data['pano_inst'], np.where(inst == 0, -1, inst - 1).transpose(2, 1, 0))
     got_sem, got_inst = load_prediction(path, (3, 4, 5), layout='official')
     np.testing.assert_array_equal(got_sem, sem)
-    np.testing.assert_array_equal(got_inst, np.where(inst == -1, 0, inst))  # ours: 0 = no instance
+    np.testing.assert_array_equal(got_inst, inst)  # read back in ours
+    with pytest.raises(ValueError, match='negative ids'):  # the writer takes our ids, never -1
+        save_prediction(path, sem, inst - 1, layout='official')
     bad = tmp_path / 'bad.npz'
     np.savez(bad, pano_sem=sem.transpose(2, 1, 0), pano_inst=np.full((5, 4, 3), -2, np.int32))
     with pytest.raises(ValueError, match='below -1'):
@@ -200,7 +202,10 @@ def test_official_writer_round_trip(tmp_path):
         save_prediction(path, sem, inst, layout='zyx')
 
 
-def test_minvis_reads_embeddings_from_the_files(dataset, tmp_path):
+@pytest.mark.parametrize('layout', ['ours', 'official'])
+def test_minvis_reads_embeddings_from_the_files(dataset, tmp_path, layout):
+    """The embeddings stay keyed by the ids their voxels carry in both layouts (the release's
+    ``obj_idxes`` count from 0 like its ``pano_inst``)."""
     root = tmp_path
     infos = mmengine.load(dataset / 'infos.pkl')['data_list']
     for info in infos:
@@ -212,13 +217,27 @@ def test_minvis_reads_embeddings_from_the_files(dataset, tmp_path):
         embeds = np.stack([np.eye(32)[int(np.unique(gt[inst == i])[0])] for i in ids])
         dst = prediction_path(root / 'pred', info['scene_token'], info['token'])
         dst.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(
-            dst, pano_sem=sem, pano_inst=inst, layout=np.array('XYZ'), obj_idxes=ids, obj_embeddings=embeds
-        )
+        if layout == 'ours':
+            np.savez(
+                dst,
+                pano_sem=sem,
+                pano_inst=inst,
+                layout=np.array('XYZ'),
+                obj_idxes=ids,
+                obj_embeddings=embeds,
+            )
+        else:  # the release's file: [Z, Y, X], -1 = none, ids (and obj_idxes) from 0
+            np.savez(
+                dst,
+                pano_sem=sem.transpose(2, 1, 0),
+                pano_inst=(inst.astype(np.int64) - 1).transpose(2, 1, 0),
+                obj_idxes=ids.astype(np.int64) - 1,
+                obj_embeddings=embeds,
+            )
     mmengine.dump(mmengine.load(dataset / 'infos.pkl'), root / 'infos.pkl')
     for name in ('occ',):
         (root / name).symlink_to(dataset / name)
-    result = _track_and_score(root, 'minvis')
+    result = _track_and_score(root, 'minvis', layout=layout)
     assert result['AQ'] == pytest.approx(100.0)
     # without embeddings MinVIS stops with the file named
     with pytest.raises(KeyError, match='obj_embeddings'):

@@ -26,6 +26,7 @@ grid_frame = 'ego'
 load_points = dict(
     type='LoadPointsFromFile', coord_type='LIDAR', load_dim=5, use_dim=5, backend_args=backend_args
 )
+# Images load as B, G, R (mmcv), the order the released network sees (model.data_preprocessor).
 load_images = dict(type='LaGSLoadMultiViewImages', camera_names=camera_names, backend_args=backend_args)
 # The release's image transform (its RandomScaleAndCropImages / ScaleAndCropImages on torchvision's
 # antialiased resized_crop): a box of image_size / scale source pixels, bottom-aligned (h_offset 1.0),
@@ -52,6 +53,13 @@ load_occ_gt = dict(
     type='LaGSLoadOccPanopticGT', grid_shape=grid_shape, num_classes=num_classes, backend_args=backend_args
 )
 to_grid_frame = dict(type='LaGSGridFrame', frame=grid_frame)
+# The release rebuilds the voxel instance ids from ALL annotated boxes of the frame, in training and
+# at evaluation (its occupancy.BuildInstanceLabels): closed voxel-cube / box overlap per class; one box
+# -> it; several -> the smallest extent-scaled distance; none -> the nearest box within 100 m, else no
+# instance (docs/data.md). It runs in the grid frame, before any box filter.
+build_instance_labels = dict(
+    type='LaGSBuildInstanceLabels', thing_classes=list(range(1, 11)), max_distance=100.0
+)
 # Training drops the boxes whose instance owns no camera-visible voxel, and resamples a frame left
 # without boxes (the release's DropLabelsWithoutOccupancy(mask=camera) + DropSamplesWithoutGtBoxes).
 drop_invisible_instances = dict(
@@ -66,6 +74,7 @@ train_pipeline = [
     depth_targets,
     load_occ_gt,
     to_grid_frame,
+    build_instance_labels,
     drop_invisible_instances,
     pack_inputs,
 ]
@@ -76,6 +85,7 @@ test_pipeline = [
     depth_targets,
     load_occ_gt,
     to_grid_frame,
+    build_instance_labels,
     pack_inputs,
 ]
 # Stage 2 trains on 3-frame clips (`train_dataloader = dict(dataset=clip_train_dataset)`). As in the
@@ -99,6 +109,7 @@ clip_train_pipeline = [
     depth_targets,
     load_occ_gt,
     to_grid_frame,
+    build_instance_labels,
     drop_invisible_instances,
     pack_inputs,
 ]

@@ -109,6 +109,8 @@ test_dataloader = val_dataloader
 # What a model needs to know of this dataset (a full config plugs it in: `model = {{_base_.waymo_model}}`);
 # the coarse stream's camera embedding (num_cams=6) covers the 5 Waymo cameras.
 waymo_free_label = 15
+# Instance logit k is class waymo_thing_classes[k]: the release's Waymo detection order (vehicle,
+# pedestrian, cyclist; config/data/labels/detection/waymo.yaml) mapped by name to Occ3D-Waymo ids.
 waymo_thing_classes = (1, 2, 4)  # vehicle, pedestrian, cyclist
 # The release weights the Waymo classes (its voxel and Gaussian semantic losses; free last).
 waymo_class_weights = [

@@ -9,7 +9,9 @@ embed_dims = 256
 num_cams = 6
 num_occ_classes = 18  # 0 others ... 16 vegetation, 17 free
 free_label = 17
-thing_classes = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10)
+# Instance logit k is Occ3D class thing_classes[k], in the release's detection order (as lags_v99.py;
+# the synthetic world uses the Occ3D-nuScenes classes).
+thing_classes = (4, 10, 3, 9, 6, 2, 7, 5, 8, 1)
 stuff_classes = (0, 11, 12, 13, 14, 15, 16)
 
 # Loss and matching-cost building blocks of the decoder criterion (the weights are set below).
@@ -26,11 +28,13 @@ model = dict(
     # 'lidar': grid, labels and GT boxes in the LiDAR frame; the Occ3D-nuScenes configs use 'ego'
     # (it must equal the pipeline's LaGSGridFrame frame; the model checks it on every sample).
     grid=dict(range=grid_range, voxel_size=voxel_size, frame='lidar'),
+    # Released: the network sees B, G, R (the loader's mmcv order, not flipped), normalised with the
+    # B, G, R mean / std, padded to a multiple of 32 with 0 after normalisation (docs/frontend.md).
     data_preprocessor=dict(
         type='Det3DDataPreprocessor',
-        mean=[123.675, 116.28, 103.53],
-        std=[58.395, 57.12, 57.375],
-        bgr_to_rgb=True,
+        mean=[103.53, 116.28, 123.675],
+        std=[57.375, 57.12, 58.395],
+        bgr_to_rgb=False,
         pad_size_divisor=32,
     ),
     # Stage 1: VoVNetV2-99 (eSE); stages 4-5 fused by the CP-FPN into one 256-channel level.
@@ -47,6 +51,11 @@ model = dict(
         depth_min=1.0,
         depth_max=45.0,
         downsample=16,
+        # the released lifting: rays through each feature cell's top-left corner, points at the bin
+        # starts, voxel index by truncation toward zero (docs/frontend.md, 'Geometry')
+        cell_anchor='corner',
+        bin_anchor='start',
+        voxel_rounding='trunc',
     ),
     # Stage 4: 3D ResNet pyramid V0 (32, 200, 200, 16), V1 (64, 100, 100, 8), V2 (96, 50, 50, 4).
     voxel_backbone=dict(
@@ -83,7 +92,16 @@ model = dict(
         free_class=free_label,
         img_levels=(0,),
         smsa=dict(num_heads=8, window=1024),
-        splatter=dict(cutoff=3.0),
+        splatter=dict(
+            # Released vsplat3d: every voxel of the cube of radius max(1, ceil(3 s_max / voxel))
+            # counts (no Mahalanobis cutoff), features 0 where the weight sum <= 1e-8, Gaussians of
+            # opacity <= 0 dropped.
+            cutoff=None,
+            scale_multiplier=3.0,
+            min_radius=1,
+            weight_eps=1e-8,
+            opacity_threshold=0.0,
+        ),
         merge=dict(pyramid_channels=(32, 64, 96), decoder_channels=(embed_dims, 64, 96)),
         loss_semantic=dict(type='GaussianSemanticLoss', loss_weight=10.0, free_weight=0.25),
     ),
@@ -126,7 +144,14 @@ model = dict(
         ),
     ),
     # Stage 18: the inference merge; its classes come from the decoder.
-    panoptic_fusion_head=dict(type='LaGSPanopticFusionHead', score_thr=0.2, mask_thr=0.5, stuff_mask_thr=0.5),
+    panoptic_fusion_head=dict(
+        type='LaGSPanopticFusionHead',
+        score_thr=0.2,
+        sem_score_thr=0.2,
+        mask_thr=0.5,
+        stuff_mask_thr=0.5,
+        overlap_thr=0.0,
+    ),
 )
 
 # Test-time Gaussian sampling from fixed seeds (VoxelToGaussianSampler.test_seed): the baselines of

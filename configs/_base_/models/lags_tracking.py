@@ -1,12 +1,22 @@
 # Tracking parts of LaGS (stages 15-17, training stage 2): runtime tracker, PF-Track refiner and its
 # losses. Stage-2 configs add this base and plug the three dicts into `model` (see
 # configs/lags/*-stage2.py); the clip-aware data preprocessor replaces Det3DDataPreprocessor.
+# The release's bookkeeping (base.yaml + base-tracking.yaml): refined outputs recorded where the
+# refined score >= 0.4, tracks active / born where > 0.4, reported where > 0.2, kept while fewer
+# than 7 consecutive inactive frames; box output: the best 150 reported. Ids restart per sequence
+# from 1: ours = the release's id + 1 (pano_inst 0 = no instance).
 lags_tracker = dict(
     type='LaGSRuntimeTracker',
     birth_score_thr=0.4,
     track_score_thr=0.4,
-    max_missed_frames=7,
+    record_score_thr=0.4,
     output_score_thr=0.2,
+    max_age_since_update=7,
+    shifted_score=0.01,
+    first_id=1,
+    max_reported_boxes=150,
+    post_center_range=[-61.2, -61.2, -10.0, 61.2, 61.2, 10.0],
+    use_future_motion=True,
     per_frame=False,  # True: the Per-Frame baseline (fresh ids every frame)
 )
 # grid / embed_dims / num_classes come from the model (LaGS.__init__). The released ST-Refiner

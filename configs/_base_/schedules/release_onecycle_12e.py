@@ -71,7 +71,12 @@ custom_hooks = [
 sync_bn = 'torch'
 
 train_cfg = dict(type='EpochBasedTrainLoop', max_epochs=max_epochs, val_interval=max_epochs)
-val_cfg = dict(type='ValLoop')
-test_cfg = dict(type='TestLoop')
+# The release evaluates as it trains: Lightning's bf16-mixed (every forward under bf16 autocast, so
+# mask logits and scores are bf16 before their thresholds) with TF32 matmuls (float32_matmul_precision
+# high), on GPUs. On CPU these loops run in float32 (`devices`): CPU runs of the paper configs are
+# checks against float32 references. Waymo configs set autocast=None (the release runs them in fp32).
+release_eval_precision = dict(autocast='bf16', float32_matmul_precision='high', devices=('cuda',))
+val_cfg = dict(type='LaGSValLoop', **release_eval_precision)
+test_cfg = dict(type='LaGSTestLoop', **release_eval_precision)
 
 auto_scale_lr = dict(enable=False, base_batch_size=8)

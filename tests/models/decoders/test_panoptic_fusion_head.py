@@ -72,9 +72,49 @@ def test_tracked_scores_keep_only_the_reported_tracks():
     assert (pred['pano_inst'][unreported] == 0).all() and not (pred['pano_sem'][unreported] == 4).any()
 
 
+def test_invalid_queries_are_dropped_and_thresholds_are_strict():
+    gt = scene_gt()
+    layer, volume = _perfect(gt, chans=8)
+    [pred] = _head()(dict(layers=[layer]), volume)
+    valid = torch.ones(6, dtype=torch.bool)
+    valid[0] = False  # the release's instance_valid: query 0 (the car of GT id 9) is not reported
+    [pred_v] = _head()(dict(layers=[layer]), volume, inst_valid=[valid])
+    assert 0 not in pred_v['inst_query_idx'].tolist() and 1 not in pred_v['pano_inst'].unique().tolist()
+    assert 1 in pred['pano_inst'].unique().tolist()
+    # a score exactly at the threshold is dropped (the release keeps score > threshold)
+    top = float(layer['inst_cls_logits'][0, 0].sigmoid().max())
+    [pred_t] = _head(score_thr=top)(dict(layers=[layer]), volume)
+    assert 0 not in pred_t['inst_query_idx'].tolist()
+
+
+def test_merge_logits_matches_forward():
+    gt = scene_gt()
+    layer, volume = _perfect(gt, chans=8)
+    head = _head(merge_mode='joint')
+    [pred] = head(dict(layers=[layer]), volume)
+    out = head.merge_logits(
+        layer['inst_cls_logits'][0],
+        head_mask_logits(layer['inst_mask_embed'][0], volume[0]),
+        layer['sem_cls_logits'][0],
+        head_mask_logits(layer['sem_mask_embed'][0], volume[0]),
+        return_details=True,
+    )
+    assert torch.equal(out['pano_sem'], pred['pano_sem']) and torch.equal(out['pano_inst'], pred['pano_inst'])
+    assert out['details']['dominant_index'].shape == GRID
+
+
+def head_mask_logits(embed: torch.Tensor, volume: torch.Tensor) -> torch.Tensor:
+    """(Q, C) embeddings . (C, X, Y, Z) volume -> (Q, X, Y, Z) mask logits."""
+    return torch.einsum('qc,cxyz->qxyz', embed, volume)
+
+
 def test_bad_arguments_raise():
     with pytest.raises(ValueError, match='score_thr must be a probability'):
         _head(score_thr=1.5)
+    with pytest.raises(ValueError, match='overlap_thr must be a probability'):
+        _head(overlap_thr=-0.1)
+    with pytest.raises(ValueError, match='sem_score_thr must be a probability'):
+        _head(sem_score_thr=2.0)
     with pytest.raises(ValueError, match='chunk_voxels'):
         _head(chunk_voxels=0)
     with pytest.raises(ValueError, match='disjoint'):

@@ -100,8 +100,8 @@ def test_predict_equals_the_fusion_head_on_the_decoder_outputs(model):
 def test_missing_geometry_is_named(model):
     data = batch(model, seeds=(0,), training=False)
     meta = dict(data['data_samples'][0].metainfo)
-    meta.pop('grid2cam')
-    with pytest.raises(KeyError, match='grid2cam'):
+    meta.pop('img2grid')  # the lifting's image -> grid matrix (LaGSGridFrame)
+    with pytest.raises(KeyError, match='img2grid'):
         model(data['inputs'], [Det3DDataSample(metainfo=meta)], mode='predict')
 
 

@@ -76,3 +76,22 @@ def test_backend_is_configurable_and_engines_agree():
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13)
     with pytest.raises(ValueError, match="backend must be one of.*'fused'"):
         GaussianSplatter(**geometry, backend='fused')
+
+
+def test_defaults_are_the_release_and_options_reach_the_op():
+    """No cutoff, cube radius max(1, ceil(3 s / voxel)), eps 1e-8, opacity-0 dropped (vsplat3d)."""
+    splatter = GaussianSplatter(grid=GRID)
+    assert splatter.options == dict(
+        cutoff=None, scale_multiplier=3.0, min_radius=1, weight_eps=1e-8, opacity_threshold=0.0
+    )
+    args = gaussians(torch.float64)
+    lo, vs = torch.zeros(3, dtype=torch.float64), torch.full((3,), 0.4).double()  # float32 buffers
+    for options in (dict(cutoff=2.0), dict(weight_eps=0.5), dict(min_radius=2), dict(opacity_threshold=0.5)):
+        out = GaussianSplatter(grid=GRID, **options)(*args)
+        ref = ops.gaussian_splat(*args, lo, vs, (4, 4, 2), **options)
+        for a, b in zip(out, ref):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+    with pytest.raises(ValueError, match='weight_eps'):
+        GaussianSplatter(grid=GRID, weight_eps=-1.0)
+    with pytest.raises(ValueError, match='cutoff'):
+        GaussianSplatter(grid=GRID, cutoff=0.0)

@@ -174,7 +174,7 @@ def test_the_paper_config_builds_the_paper_encoder():
     assert fine.ffn.layers[0][0].out_features == 512
     assert enc.smsa[0].attn.window == 1024
     assert [h.scale_range for h in enc.heads] == [(0.1, 1.5), (1.0, 3.0)]
-    assert enc.splatter.grid.shape == (200, 200, 16) and enc.splatter.cutoff == 3.0
+    assert enc.splatter.grid.shape == (200, 200, 16) and enc.splatter.cutoff is None  # release: no cutoff
     assert enc.loss_semantic.loss_weight == 10.0 and enc.stream_names == ('fine', 'coarse')
 
 

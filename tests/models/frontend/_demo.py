@@ -15,8 +15,10 @@ from lags.datasets.transforms import NUSCENES_CAMERA_NAMES
 
 DEMO_INFO = 'n015-2018-07-24-11-22-45+0800.pkl'
 ORIG_HW = (900, 1600)
-IMAGENET_MEAN = np.array([123.675, 116.28, 103.53])
-IMAGENET_STD = np.array([58.395, 57.12, 57.375])
+# The network's input convention (the release's, docs/frontend.md): channels B, G, R normalised with
+# the B, G, R mean / std.
+MEAN_BGR = np.array([103.53, 116.28, 123.675])
+STD_BGR = np.array([57.375, 57.12, 58.395])
 
 
 def load_demo(demo_dir: str) -> dict:
@@ -40,13 +42,14 @@ def load_lidar_xyz(path: str) -> np.ndarray:
 
 
 def aug_matrix(scale: float, crop_xy: tuple[float, float], flip_width: float | None = None) -> np.ndarray:
-    """4x4 original -> augmented pixels: ``u' = scale * u - x0`` (then ``W' - u'`` if flipped)."""
+    """4x4 original -> augmented pixels: ``u' = scale * u - x0`` (then ``W' - u'`` if flipped), in the
+    pipeline's depth-scaled form (acts on ``[u d, v d, d, 1]``: the translation is in column 2)."""
     mat = np.eye(4)
     mat[0, 0] = mat[1, 1] = scale
-    mat[0, 3], mat[1, 3] = -crop_xy[0], -crop_xy[1]
+    mat[0, 2], mat[1, 2] = -crop_xy[0], -crop_xy[1]
     if flip_width is not None:
         flip = np.eye(4)
-        flip[0, 0], flip[0, 3] = -1.0, flip_width
+        flip[0, 0], flip[0, 2] = -1.0, flip_width
         mat = flip @ mat
     return mat
 
@@ -65,9 +68,8 @@ def sparse_depth(
     the closest return wins where several hit one pixel."""
     p_cam = (lidar2cam @ np.c_[xyz, np.ones(len(xyz))].T)[:3].T
     p_cam = p_cam[p_cam[:, 2] > 1e-3]
-    uvw = (cam2img @ p_cam.T).T
-    uv = np.c_[uvw[:, :2] / uvw[:, 2:3], p_cam[:, 2], np.ones(len(p_cam))]
-    uv = (aug @ uv.T).T
+    uvw = (aug[:3, :3] @ cam2img @ p_cam.T).T  # [u' d, v' d, d] (depth-scaled img_aug_mat)
+    uv = np.c_[uvw[:, :2] / uvw[:, 2:3], uvw[:, 2]]
     col, row = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
     keep = (col >= 0) & (col < out_hw[1]) & (row >= 0) & (row < out_hw[0])
     depth = np.full(out_hw, np.inf)
@@ -79,14 +81,14 @@ def sparse_depth(
 def load_images(
     paths: list[str], scale: float, crop_xy: tuple[int, int], out_hw: tuple[int, int]
 ) -> np.ndarray:
-    """(N, 3, H, W) float32 ImageNet-normalised RGB: resize by ``scale`` then crop at ``crop_xy``."""
+    """(N, 3, H, W) float32 normalised B, G, R: resize by ``scale`` then crop at ``crop_xy``."""
     import cv2
 
     out = []
     for path in paths:
-        img = cv2.imread(path)[:, :, ::-1]  # BGR -> RGB
+        img = cv2.imread(path)  # B, G, R, as the network sees them
         img = cv2.resize(img, (round(ORIG_HW[1] * scale), round(ORIG_HW[0] * scale)))
         x0, y0 = crop_xy
         img = img[y0 : y0 + out_hw[0], x0 : x0 + out_hw[1]].astype(np.float64)
-        out.append(((img - IMAGENET_MEAN) / IMAGENET_STD).transpose(2, 0, 1))
+        out.append(((img - MEAN_BGR) / STD_BGR).transpose(2, 0, 1))
     return np.stack(out).astype(np.float32)

@@ -27,18 +27,26 @@ def test_camera_vector_layout():
     cam2frame = torch.arange(16, dtype=torch.float64).view(4, 4)
     aug = torch.eye(4, dtype=torch.float64)
     aug[0, 0] = aug[1, 1] = 0.5
-    aug[1, 3] = -10.0  # resize by 1/2, then crop 10 rows off the top
+    aug[1, 2] = -10.0  # resize by 1/2, then crop 10 rows off the top (depth-scaled: column 2)
     vec = depth_camera_params(k.expand(1, 2, 3, 3), cam2frame.expand(1, 2, 4, 4), aug.expand(1, 2, 4, 4))
     assert vec.shape == (1, 2, 17) and vec.dtype == torch.float64
     expected = torch.tensor(
         [50.0, 45.0, 20.0, 5.0, 0.25, *cam2frame[:3].flatten().tolist()], dtype=torch.float64
     )
     torch.testing.assert_close(vec[0, 1], expected)
-    # A 3x3 2-D affine augmentation is read like lss_geometry does (translation in column 2).
-    aug3 = torch.tensor([[0.5, 0, 0], [0, 0.5, -10.0], [0, 0, 1]], dtype=torch.float64)
+    # The 3x3 form is the 4x4's top-left block, as in lss_geometry.
+    aug3 = aug[:3, :3]
     torch.testing.assert_close(
         depth_camera_params(k.expand(1, 2, 3, 3), cam2frame.expand(1, 2, 4, 4), aug3.expand(1, 2, 3, 3)), vec
     )
+    # mmdet3d's ImageAug3D form (translation in column 3) would silently drop the crop: refused.
+    mmdet3d_form = torch.eye(4, dtype=torch.float64)
+    mmdet3d_form[0, 0] = mmdet3d_form[1, 1] = 0.5
+    mmdet3d_form[1, 3] = -10.0
+    with pytest.raises(ValueError, match='column 2'):
+        depth_camera_params(
+            k.expand(1, 2, 3, 3), cam2frame.expand(1, 2, 4, 4), mmdet3d_form.expand(1, 2, 4, 4)
+        )
 
 
 def test_camera_vector_shape_errors():
@@ -86,7 +94,8 @@ def test_released_defaults():
 
 
 def test_view_transformer_passes_the_camera_vector():
-    """LSSViewTransformer builds the vector from cam2img, img_aug_matrix and inv(lidar2cam)."""
+    """LSSViewTransformer builds the vector from cam2img, img_aug_matrix and cam2grid (the static
+    calibrated camera -> grid frame), not from the lifting's extrinsic (row 6 of the test path)."""
     torch.manual_seed(0)
     vt = MODELS.build(
         dict(
@@ -103,11 +112,20 @@ def test_view_transformer_passes_the_camera_vector():
     ).eval()
     cam2img, lidar2cam = _pinhole_rig(bsz=1)
     aug = torch.eye(4, dtype=torch.float64).expand(1, 2, 4, 4).clone()
-    aug[..., 0, 3] = -2.0
+    aug[..., 0, 2] = -2.0
+    # The static calibration differs from the lifting's extrinsic (ego motion between timestamps).
+    cam2grid = torch.linalg.inv(lidar2cam).clone()
+    cam2grid[..., 0, 3] += 0.3
     feats = torch.randn(1, 2, 6, 4, 8)
-    volume, depth = vt(feats, cam2img=cam2img, img_aug_matrix=aug, lidar2cam=lidar2cam)
+    volume, depth = vt(feats, cam2img=cam2img, img_aug_matrix=aug, lidar2cam=lidar2cam, cam2grid=cam2grid)
     assert volume.shape == (1, 3, 16, 16, 4) and depth.shape == (1, 2, 5, 4, 8)
-    camera = depth_camera_params(cam2img, torch.linalg.inv(lidar2cam), aug)
-    torch.testing.assert_close(vt.camera_params(cam2img, aug, lidar2cam=lidar2cam), camera)
+    camera = depth_camera_params(cam2img, cam2grid, aug)
+    torch.testing.assert_close(vt.camera_params(cam2img, aug, cam2grid), camera)
     expected, _ = vt.depth_head(feats, camera.float())
     torch.testing.assert_close(depth, expected)
+    lidar_timestamp, _ = vt.depth_head(
+        feats, depth_camera_params(cam2img, torch.linalg.inv(lidar2cam), aug).float()
+    )
+    assert not torch.allclose(depth, lidar_timestamp)
+    with pytest.raises(ValueError, match='cam2grid'):
+        vt(feats, cam2img=cam2img, img_aug_matrix=aug, lidar2cam=lidar2cam)

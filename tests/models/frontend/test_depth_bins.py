@@ -1,9 +1,9 @@
-"""Depth-bin layouts: edges, centres and bin lookup."""
+"""Depth-bin layouts: edges, centres, the lifting's bin depths and bin lookup."""
 
 import pytest
 import torch
 
-from lags.models.view_transformers import depth_bin_centres, depth_bin_edges, depth_to_bin
+from lags.models.view_transformers import depth_bin_centres, depth_bin_edges, depth_to_bin, lifting_depths
 
 
 def test_uniform_paper_bins():
@@ -14,6 +14,24 @@ def test_uniform_paper_bins():
     centres = depth_bin_centres(1.0, 45.0, 92)
     assert float(centres[0]) == pytest.approx(1.0 + 22.0 / 92)
     assert float(centres[-1]) == pytest.approx(45.0 - 22.0 / 92)
+
+
+def test_lifting_depths_are_the_bin_starts_in_float32():
+    """The release lifts bin k at its start 1 + k * 44 / 92 (float32: k * float32(44 / 92) + 1),
+    not at its centre; 45 m is never reached."""
+    starts = lifting_depths(1.0, 45.0, 92)
+    assert starts.dtype == torch.float32 and starts.shape == (92,)
+    expected = torch.arange(92, dtype=torch.float32) * torch.tensor(44.0 / 92, dtype=torch.float32) + 1.0
+    assert torch.equal(starts, expected)
+    assert float(starts[0]) == 1.0 and float(starts[-1]) == pytest.approx(45.0 - 44.0 / 92)
+    torch.testing.assert_close(starts.double(), depth_bin_edges(1.0, 45.0, 92)[:-1], rtol=0, atol=1e-5)
+    centres = lifting_depths(1.0, 45.0, 92, anchor='centre')
+    half_bin = torch.full((92,), 22.0 / 92, dtype=torch.float64)
+    torch.testing.assert_close(centres.double() - starts.double(), half_bin, rtol=0, atol=1e-5)
+    lid = lifting_depths(1.0, 45.0, 4, 'lid')
+    assert torch.equal(lid, torch.tensor([1.0, 5.4, 14.2, 27.4]))
+    with pytest.raises(ValueError, match='anchor'):
+        lifting_depths(anchor='end')
 
 
 def test_lid_widths_grow_linearly():

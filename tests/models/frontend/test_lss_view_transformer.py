@@ -1,4 +1,5 @@
-"""LSSViewTransformer: config wiring, forward shapes, mass conservation, plan reuse, autocast."""
+"""LSSViewTransformer: config wiring, forward shapes, mass conservation, plan reuse, autocast, the
+release's lifting conventions and their options."""
 
 import math
 
@@ -7,6 +8,7 @@ import torch
 from mmdet3d.registry import MODELS
 
 import lags  # noqa: F401  (registration)
+from lags.models.view_transformers import float32_grid_shape, image_to_frame
 from lags.structures import GridSpec
 
 SMALL_GRID = GridSpec((-8.0, -8.0, -2.0, 8.0, 8.0, 2.0), (1.0, 1.0, 1.0))
@@ -15,8 +17,9 @@ SMALL_HEAD = dict(type='LaGSDepthHead', mid_channels=8, context_channels=3, num_
 
 
 def _pinhole_rig(bsz=1, ncam=2):
-    """Cameras at the origin looking along +x / +y of the frame (camera z forward, y down)."""
-    k = torch.tensor([[20.0, 0, 16], [0, 20, 8], [0, 0, 1]], dtype=torch.float64)
+    """Cameras at the origin looking along +x / +y of the frame (camera z forward, y down); the
+    corner rays of a 16x32 image at stride 4 (v = 0, 4, 8, 12) stay within +-1.8 m of z = 0 up to 6 m."""
+    k = torch.tensor([[20.0, 0, 16], [0, 20, 6], [0, 0, 1]], dtype=torch.float64)
     cam2img = k.expand(bsz, ncam, 3, 3).clone()
     looks = []
     for n in range(ncam):
@@ -136,11 +139,84 @@ def test_bad_config_raises(kwargs, match):
 
 def test_paper_defaults():
     vt = MODELS.build(dict(type='LSSViewTransformer', grid=PAPER_GRID.to_dict()))
-    assert vt.grid == PAPER_GRID and vt.grid.shape == (200, 200, 16)
+    assert vt.grid == PAPER_GRID and vt.grid.shape == (200, 200, 16) == float32_grid_shape(vt.grid)
     assert vt.num_bins == 92 and vt.downsample == 16
     assert vt.out_channels == 256 and vt.frame == 'lidar'
     assert vt.loss_depth.loss_weight == 1.0
-    assert float(vt.depth_centres[0]) == pytest.approx(1.0 + 22.0 / 92)
+    # The release's conventions: bin starts, corner rays, truncation.
+    assert (vt.bin_anchor, vt.cell_anchor, vt.voxel_rounding) == ('start', 'corner', 'trunc')
+    assert vt.bin_depths.dtype == torch.float32
+    assert float(vt.bin_depths[0]) == 1.0 and float(vt.bin_depths[-1]) == pytest.approx(45.0 - 44.0 / 92)
+
+
+def test_grid_size_is_counted_in_float32():
+    """80 m / 0.4 m is 200 in float32 and 199.999997 -> 199 in float64 on the float32 values: the
+    release counts in float32; a grid whose float32 count differs from GridSpec's is refused."""
+    f32 = torch.tensor([80.0, 0.4], dtype=torch.float32).double()
+    assert int(f32[0] / f32[1]) == 199 and float32_grid_shape(PAPER_GRID) == (200, 200, 16)
+    odd = GridSpec((0.0, 0.0, 0.0, 1.3, 1.0, 1.0), (0.1, 0.5, 0.5))  # 1.3f / 0.1f = 12.999999
+    assert odd.shape == (13, 2, 2) and float32_grid_shape(odd) == (12, 2, 2)
+    with pytest.raises(ValueError, match='float32'):
+        _vt(grid=odd.to_dict())
+
+
+def test_release_conventions_and_their_options():
+    """Corner rays and bin starts by default; the former pixel centres / bin centres / floor remain
+    options, each moving the points as stated."""
+    cam2img, lidar2cam = _pinhole_rig()
+    geo = dict(cam2img=cam2img, lidar2cam=lidar2cam)
+    pts = _vt().get_geometry((4, 8), **geo)
+    assert pts.dtype == torch.float32
+    # Camera 0 looks along +x (camera z): bin k at x = 1 + k exactly; u = 4 c -> lateral -(4 c - 16) / 20 x.
+    torch.testing.assert_close(pts[0, 0, :, 0, 0, 0], torch.arange(6.0) + 1.0)
+    torch.testing.assert_close(pts[0, 0, 0, 0, :, 1], -(torch.arange(8.0) * 4 - 16) / 20)
+    centre_bins = _vt(bin_anchor='centre').get_geometry((4, 8), **geo)
+    torch.testing.assert_close(centre_bins[0, 0, :, 0, 0, 0], torch.arange(6.0) + 1.5)
+    centre_rays = _vt(cell_anchor='centre').get_geometry((4, 8), **geo)
+    torch.testing.assert_close(centre_rays[0, 0, 0, 0, :, 1], -(torch.arange(8.0) * 4 + 2 - 16) / 20)
+    # A point 0.3 voxel below the grid's lower x face: voxel 0 (trunc) or dropped (floor).
+    grid = GridSpec((1.3, -8.0, -2.0, 9.3, 8.0, 2.0), (1.0, 1.0, 1.0))
+    kept = {}
+    for rounding in ('trunc', 'floor'):
+        plan = _vt(grid=grid.to_dict(), voxel_rounding=rounding).build_plan((4, 8), **geo)
+        cam0 = plan.point_index[plan.point_index < 6 * 4 * 8]  # camera 0 looks along +x
+        kept[rounding] = set((cam0 // (4 * 8)).tolist())  # its bins with a point in the grid
+    # camera 0's first bin (x = 1.0) is 0.3 voxel below x_min = 1.3: kept by trunc only
+    assert kept['trunc'] == set(range(6)) and kept['floor'] == set(range(1, 6))
+    for option, value in (('cell_anchor', 'middle'), ('bin_anchor', 'end'), ('voxel_rounding', 'round')):
+        with pytest.raises(ValueError, match=option):
+            _vt(**{option: value})
+
+
+def test_img2grid_is_the_composed_matrix_rounded_once():
+    """The pipeline's float64 img2grid and the fallback composition give the same float32 points;
+    img2grid excludes a second extrinsic."""
+    cam2img, lidar2cam = _pinhole_rig()
+    aug = torch.eye(4, dtype=torch.float64).expand(1, 2, 4, 4).clone()
+    aug[..., 0, 0] = aug[..., 1, 1] = 0.5
+    aug[..., 1, 2] = -3.0  # resize by 1/2, crop 3 rows (depth-scaled form: column 2)
+    vt = _vt()
+    img2grid = image_to_frame(cam2img, torch.linalg.inv(lidar2cam), aug)
+    k_aug = aug @ torch.nn.functional.pad(cam2img, (0, 1, 0, 1))
+    k_aug[..., 3, 3] = 1.0
+    torch.testing.assert_close(img2grid, torch.linalg.inv(k_aug @ lidar2cam), rtol=1e-12, atol=1e-12)
+    a = vt.get_geometry((4, 8), img2grid=img2grid)
+    b = vt.get_geometry((4, 8), cam2img=cam2img, img_aug_matrix=aug, lidar2cam=lidar2cam)
+    assert torch.equal(a, b) and torch.equal(a, vt.get_geometry((4, 8), img2grid=img2grid.float()))
+    with pytest.raises(ValueError, match='not both'):
+        vt.get_geometry((4, 8), img2grid=img2grid, lidar2cam=lidar2cam)
+    with pytest.raises(ValueError, match='img2grid must have shape'):
+        vt.get_geometry((4, 8), img2grid=img2grid[..., :3, :])
+
+
+def test_float64_inputs_pool_in_float64():
+    cam2img, lidar2cam = _pinhole_rig()
+    vt = _vt()
+    plan = vt.build_plan((4, 8), cam2img=cam2img, lidar2cam=lidar2cam)
+    depth = torch.rand(1, 2, 6, 4, 8, dtype=torch.float64)
+    context = torch.randn(1, 2, 3, 4, 8, dtype=torch.float64)
+    assert vt.lift(depth, context, plan).dtype == torch.float64
+    assert vt.lift(depth.half(), context.bfloat16(), plan).dtype == torch.float32
 
 
 def test_the_grid_defines_the_volume_and_is_required():
@@ -162,9 +238,11 @@ def test_missing_or_bad_camera_inputs_raise():
     vt = _vt()
     cam2img, lidar2cam = _pinhole_rig()
     feats = torch.randn(1, 2, 6, 4, 8)
-    with pytest.raises(ValueError, match='needs lidar2cam'):
+    with pytest.raises(ValueError, match='needs img2grid or lidar2cam'):
         vt(feats, cam2img=cam2img)
-    with pytest.raises(ValueError, match='needs cam2ego'):
+    with pytest.raises(ValueError, match='needs img2grid'):
+        vt(feats)
+    with pytest.raises(ValueError, match='needs img2grid or cam2ego'):
         _vt(frame='ego')(feats, cam2img=cam2img, lidar2cam=lidar2cam)
     with pytest.raises(ValueError, match='img_feats'):
         vt(feats[0], cam2img=cam2img, lidar2cam=lidar2cam)
@@ -179,7 +257,7 @@ def test_3x3_and_4x4_augmentation_forms_agree():
     cam2img, lidar2cam = _pinhole_rig()
     aff = torch.tensor([[-0.5, 0.0, 16.0], [0.0, 0.5, -2.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     full = torch.eye(4, dtype=torch.float64)
-    full[:2, :2], full[:2, 3] = aff[:2, :2], aff[:2, 2]
+    full[:3, :3] = aff  # the depth-scaled form: a 3x3 is the 4x4's top-left block
     p3 = vt.get_geometry((4, 8), cam2img=cam2img, lidar2cam=lidar2cam, img_aug_matrix=aff.expand(1, 2, 3, 3))
     p4 = vt.get_geometry((4, 8), cam2img=cam2img, lidar2cam=lidar2cam, img_aug_matrix=full.expand(1, 2, 4, 4))
     plain = vt.get_geometry((4, 8), cam2img=cam2img, lidar2cam=lidar2cam)

@@ -1,11 +1,11 @@
-"""Voxel pooling: float64 reference, gradcheck, dropped points, layout and errors."""
+"""Voxel pooling: float64 reference, gradcheck, truncation toward zero, dropped points, layout, errors."""
 
 import itertools
 
 import pytest
 import torch
 
-from lags.models.view_transformers import build_pooling_plan, lss_voxel_pool
+from lags.models.view_transformers import build_pooling_plan, lss_voxel_pool, voxel_coords
 
 GRID_MIN = (-1.0, -2.0, 0.0)
 VOXEL = (0.5, 1.0, 0.25)
@@ -23,12 +23,12 @@ def _random_case(seed: int, bsz=2, ncam=2, nbin=3, h=2, w=3, chans=4):
 
 
 def _reference(points, depth, context):
-    """Dense loop over every pseudo point, float64."""
+    """Dense loop over every pseudo point, float64; the release's index: int() truncates toward 0."""
     bsz, ncam, nbin, h, w, _ = points.shape
     out = torch.zeros(bsz, context.shape[2], *GRID, dtype=torch.float64)
     for b, n, k, r, c in itertools.product(range(bsz), range(ncam), range(nbin), range(h), range(w)):
         p = points[b, n, k, r, c].tolist()
-        idx = [int((p[a] - GRID_MIN[a]) // VOXEL[a]) for a in range(3)]
+        idx = [int((p[a] - GRID_MIN[a]) / VOXEL[a]) for a in range(3)]
         if all(0 <= idx[a] < GRID[a] for a in range(3)):
             out[b, :, idx[0], idx[1], idx[2]] += depth[b, n, k, r, c] * context[b, n, :, r, c]
     return out
@@ -57,26 +57,49 @@ def test_pool_gradcheck():
     assert torch.autograd.gradcheck(lambda d, c: lss_voxel_pool(d, c, plan, chunk_size=3), (depth, context))
 
 
-def test_grid_faces_and_batches():
-    """Lower faces belong to the voxel, upper grid faces are outside; batches stay apart."""
+@pytest.mark.parametrize('rounding', ['trunc', 'floor'])
+def test_grid_faces_and_batches(rounding):
+    """Lower faces belong to the voxel, upper grid faces are outside; batches stay apart. The
+    release truncates toward zero: up to one voxel below the lower faces lands in voxel 0 (the
+    ``floor`` option drops it)."""
     pts = torch.tensor(
         [
             [GRID_MIN[0], GRID_MIN[1], GRID_MIN[2]],  # corner voxel (0, 0, 0)
             [1.0, 0.0, 0.1],  # x on the upper face: dropped
             [0.99, 0.99, 0.49],  # last voxel (3, 2, 1)
-            [-1.01, 0.0, 0.1],  # x below the grid: dropped, not clamped to 0
+            [-1.01, 0.0, 0.1],  # x 0.02 voxel below the grid: trunc -> voxel (0, 2, 0); floor -> dropped
+            [-1.6, 0.0, 0.1],  # x 1.2 voxels below: dropped, not clamped to 0
         ],
         dtype=torch.float64,
     )
-    points = torch.stack([pts, pts.flip(0)]).view(2, 1, 1, 1, 4, 3)
-    plan = build_pooling_plan(points, GRID_MIN, VOXEL, GRID)
-    depth = torch.ones(2, 1, 1, 1, 4, dtype=torch.float64)
-    context = torch.arange(1.0, 9.0, dtype=torch.float64).view(2, 1, 1, 1, 4)
+    points = torch.stack([pts, pts.flip(0)]).view(2, 1, 1, 1, 5, 3)
+    plan = build_pooling_plan(points, GRID_MIN, VOXEL, GRID, rounding=rounding)
+    depth = torch.ones(2, 1, 1, 1, 5, dtype=torch.float64)
+    context = torch.arange(1.0, 11.0, dtype=torch.float64).view(2, 1, 1, 1, 5)
     out = lss_voxel_pool(depth, context, plan)[:, 0]
     expected = torch.zeros(2, *GRID, dtype=torch.float64)
     expected[0, 0, 0, 0], expected[0, 3, 2, 1] = 1.0, 3.0
-    expected[1, 0, 0, 0], expected[1, 3, 2, 1] = 8.0, 6.0
+    expected[1, 0, 0, 0], expected[1, 3, 2, 1] = 10.0, 8.0
+    if rounding == 'trunc':
+        expected[0, 0, 2, 0], expected[1, 0, 2, 0] = 4.0, 7.0
     torch.testing.assert_close(out, expected, atol=0, rtol=0)
+
+
+def test_voxel_coords_truncate_in_the_points_dtype():
+    """(p - min) / size in the points' dtype, then truncation: -0.5 voxel -> 0, -1.0 -> -1 (dropped)."""
+    pts = torch.tensor([[-1.25, -2.0, 0.0], [-1.5, -2.5, -0.125], [0.74, 0.99, 0.49]])
+    coords, inside = voxel_coords(pts, GRID_MIN, VOXEL, GRID)
+    assert coords.tolist() == [[0, 0, 0], [-1, 0, 0], [3, 2, 1]] and inside.tolist() == [True, False, True]
+    coords, inside = voxel_coords(pts, GRID_MIN, VOXEL, GRID, rounding='floor')
+    assert coords.tolist() == [[-1, 0, 0], [-1, -1, -1], [3, 2, 1]] and inside.tolist() == [
+        False,
+        False,
+        True,
+    ]
+    with pytest.raises(ValueError, match='rounding'):
+        voxel_coords(pts, GRID_MIN, VOXEL, GRID, rounding='round')
+    with pytest.raises(ValueError, match='floating'):
+        voxel_coords(pts.long(), GRID_MIN, VOXEL, GRID)
 
 
 def test_output_layout_and_float32():

@@ -6,7 +6,7 @@ import pytest
 import torch
 from mmdet3d.registry import MODELS
 
-from lags.models.trackers import LaGSRuntimeTracker, LaGSTrackInstances
+from lags.models.trackers import LaGSRuntimeTracker, LaGSTrackFrame, LaGSTrackInstances
 from lags.structures import GridSpec
 
 from ._helpers import EMBED, LO, NUM_CLASSES, OCC_RANGE, SIZE
@@ -59,8 +59,9 @@ def test_output_shapes_and_refined_fields():
     with torch.no_grad():
         out = model(inst)
     assert out.query.shape == (Q, EMBED) and out.cls_logits.shape == (Q, NUM_CLASSES)
-    assert out.boxes.shape == (Q, 9) and out.future_motion.shape == (Q, F, 2)
+    assert out.boxes.shape == (Q, 9) and out.future_motion.shape == (Q, F, 3)
     assert out.future_valid.all()
+    assert (out.future_motion[..., 2] == 0).all()  # this design predicts xy only
     torch.testing.assert_close(out.scores, out.cls_logits.sigmoid().amax(-1))
     torch.testing.assert_close(LO + out.ref_points * SIZE, out.boxes[:, :3])
     assert not torch.allclose(out.query, inst.query) and not torch.allclose(out.boxes, inst.boxes)
@@ -69,6 +70,8 @@ def test_output_shapes_and_refined_fields():
 
 
 def test_history_buffer_rolls_and_keeps_the_refined_embedding():
+    """As PF-Track's frame_shift: the decoded (head) outputs enter the history, the refined embedding
+    replaces the decoded one in the newest slot."""
     model = _refiner()
     inst = _instances()
     with torch.no_grad():
@@ -76,7 +79,10 @@ def test_history_buffer_rolls_and_keeps_the_refined_embedding():
     torch.testing.assert_close(out.hist_query[:, :-1], inst.hist_query[:, 1:])
     torch.testing.assert_close(out.hist_query[:, -1], out.query)
     torch.testing.assert_close(out.hist_boxes[:, :-1], inst.hist_boxes[:, 1:])
-    torch.testing.assert_close(out.hist_boxes[:, -1], out.boxes)
+    torch.testing.assert_close(out.hist_boxes[:, -1], inst.boxes)
+    torch.testing.assert_close(out.hist_ref_points[:, -1], inst.ref_points)
+    torch.testing.assert_close(out.hist_cls_logits[:, -1], inst.cls_logits)
+    torch.testing.assert_close(out.hist_scores[:, -1], inst.scores)
     assert out.hist_valid[:, :-1].tolist() == inst.hist_valid[:, 1:].tolist()
     assert out.hist_valid[:, -1].all()
 
@@ -156,15 +162,16 @@ def test_size_mismatch_and_empty_input():
         _refiner(num_history=0)
 
 
-def test_future_reasoning_moves_a_missed_track_by_the_predicted_step():
+def test_future_reasoning_moves_an_unrecorded_track_by_the_predicted_step():
     model = _refiner()
-    tracker = LaGSRuntimeTracker(grid=GRID, birth_score_thr=0.0)
+    tracker = LaGSRuntimeTracker(grid=GRID, birth_score_thr=0.0, record_score_thr=0.0)
     eye = torch.eye(4, dtype=torch.float64)
     tracker.propagate(eye, 0.0, sequence_start=True)
+    dets = _instances(num=2)
     with torch.no_grad():
-        refined = model(_instances(num=2))
-    tracker.update(refined)  # both born (birth threshold 0)
-    step0, step1 = refined.future_motion[:, 0], refined.future_motion[:, 1]
+        refined = model(dets)
+    tracker.update(LaGSTrackFrame(dets, dets, refined))  # both recorded and born (thresholds 0)
+    step0, step1 = refined.future_motion[:, 0, :2], refined.future_motion[:, 1, :2]
 
     tracks = tracker.propagate(eye, 0.5)
     moved = LO + tracks.ref_points * SIZE
@@ -172,12 +179,13 @@ def test_future_reasoning_moves_a_missed_track_by_the_predicted_step():
     torch.testing.assert_close(moved[:, :2], start[:, :2] + step0)
     torch.testing.assert_close(moved[:, 2], start[:, 2])
 
-    # This frame both tracks are missed (score 0.1): they keep the predicted position, then the
-    # next propagation moves them by the second predicted step of the earlier frame.
+    # This frame neither track is recorded (refined score 0.1 < 0.4): they keep the predicted
+    # position, and the next propagation moves them by the second predicted step of the earlier frame.
+    tracker.record_score_thr = 0.4
     with torch.no_grad():
         frame = model(tracks)
     frame = frame.replace(scores=torch.full((2,), 0.1, dtype=torch.float64))
-    tracker.update(frame)
+    tracker.update(LaGSTrackFrame(tracks, tracks, frame))
     tracks = tracker.propagate(eye, 1.0)
     torch.testing.assert_close((LO + tracks.ref_points * SIZE)[:, :2], start[:, :2] + step0 + step1)
 
@@ -193,13 +201,14 @@ def test_paper_size_refiner_runs():
     )
     with torch.no_grad():
         out = model(inst)
-    assert out.future_motion.shape == (num, 8, 2) and out.hist_query.shape == (num, 3, 256)
+    assert out.future_motion.shape == (num, 8, 3) and out.hist_query.shape == (num, 3, 256)
     assert torch.isfinite(out.query).all() and torch.isfinite(out.boxes).all()
 
 
 def test_a_fresh_refiner_keeps_the_decoded_class_scores():
     """The class head is a zero-initialised residual: before training, refining changes no score
-    (the tracker's birth threshold then acts on the decoder's scores from the first iteration)."""
+    (the tracker's record / birth thresholds then act on the decoder's scores from the first
+    iteration)."""
     refiner = _refiner()
     refiner.init_weights()
     inst = _instances(3)

@@ -202,9 +202,9 @@ def test_released_refiner_requires_query_pos_and_rolls_history():
     assert out.hist_valid[:, -1].all() and out.hist_valid[:, :-1].tolist() == inst.hist_valid[:, 1:].tolist()
     torch.testing.assert_close(out.hist_query[:, :-1], inst.hist_query[:, 1:])
     torch.testing.assert_close(out.hist_query[:, -1], out.query)
-    torch.testing.assert_close(out.hist_boxes[:, -1], out.boxes)
+    torch.testing.assert_close(out.hist_boxes[:, -1], inst.boxes)  # the decoded box (frame_shift)
     torch.testing.assert_close(LO + out.ref_points * SIZE, out.boxes[:, :3])
-    assert out.future_motion.shape == (Q, F, 2) and out.future_valid.all()
+    assert out.future_motion.shape == (Q, F, 3) and out.future_valid.all()
     assert (out.boxes[:, 3:6] > 0).all()
     assert not hasattr(model, 'pos_mlp')  # only the released block
     assert sorted({k.split('.')[0] for k in model.state_dict()}) == ['reasoner']
@@ -229,7 +229,7 @@ def test_refiner_loss_reaches_the_released_future_and_refinement():
     losses = loss_fn.loss_by_targets(
         out.cls_logits,
         out.boxes,
-        out.future_motion,
+        out.future_motion[..., :2],
         labels,
         inst.boxes,
         torch.ones(Q, F, 2, dtype=torch.float64),

@@ -26,7 +26,9 @@ def test_from_detections_defaults_and_scores():
     assert inst.age.tolist() == [0, 0, 0] and inst.misses.tolist() == [0, 0, 0]
     assert not inst.hist_valid.any() and not inst.future_valid.any()
     assert inst.hist_query.shape == (3, 4, 5) and inst.hist_boxes.shape == (3, 4, 9)
-    assert inst.future_motion.shape == (3, 6, 2)
+    assert inst.future_motion.shape == (3, 6, 3) and inst.future_ref_points.shape == (3, 6, 3)
+    assert inst.future_boxes.shape == (3, 6, 9) and inst.hist_ref_points.shape == (3, 4, 3)
+    assert inst.hist_cls_logits.shape == (3, 4, 2) and inst.hist_scores.shape == (3, 4)
     # max sigmoid per row: sigmoid(0), sigmoid(3), sigmoid(-1)
     expected = torch.sigmoid(torch.tensor([0.0, 3.0, -1.0]))
     torch.testing.assert_close(inst.scores, expected)
@@ -88,3 +90,23 @@ def test_to_casts_only_floats_and_detach_cuts_graph():
     c = inst.clone()
     c.boxes[0, 0] = 123.0
     assert inst.boxes[0, 0] != 123.0
+
+
+def test_push_history_rolls_every_buffer_and_marks_the_newest_valid():
+    inst = detections([[0.0, 0, 0], [1.0, 1, 1]], [0.5, 0.6], seed=1)
+    inst = inst.replace(hist_valid=torch.tensor([[False, False, True], [False, True, True]]))
+    cur = detections([[5.0, 0, 0], [6.0, 1, 1]], [0.7, 0.8], seed=2)
+    out = inst.push_history(cur)
+    assert out.hist_valid.tolist() == [[False, True, True], [True, True, True]]
+    for name, new in (
+        ('hist_query', cur.query),
+        ('hist_ref_points', cur.ref_points),
+        ('hist_boxes', cur.boxes),
+        ('hist_cls_logits', cur.cls_logits),
+        ('hist_scores', cur.scores),
+    ):
+        torch.testing.assert_close(getattr(out, name)[:, -1], new)
+        torch.testing.assert_close(getattr(out, name)[:, :-1], getattr(inst, name)[:, 1:])
+    torch.testing.assert_close(out.query, inst.query)  # only the buffers change
+    with pytest.raises(ValueError, match='push_history'):
+        inst.push_history(cur[0])

@@ -9,7 +9,9 @@ from the outside, with
 
 - a forward hook on ``model.encoder``, which keeps its ``EncoderOutput`` (the Gaussians);
 - a wrapper around ``model.runtime_tracker.update``, which keeps its ``LaGSTrackerOutput`` (the
-  reported tracks: ids, class logits, scores, boxes), and
+  reported tracks: ids, class logits, scores, boxes), or, for an association baseline
+  (``model.tracker`` a ``LaGSAssociator``), around its ``associate``, which keeps the track id of
+  each fused instance, and
 - a forward hook on ``model.panoptic_fusion_head`` for single-frame models (no tracker: ids are
   query indices + 1).
 
@@ -52,13 +54,18 @@ from ..engine.checkpoint import (
     partial_load_policy,
 )
 from ..evaluation.functional.prediction_io import prediction_path, save_prediction
-from .frames import FrameError, frame_from_info, validate_frame
+from .frames import FrameError, frame_from_info, sequence_flag, validate_frame
 
 #: Default time gap (s) above which a frame starts a new sequence: four nuScenes keyframe intervals
 #: (0.5 s); a longer gap (a dropped stream, a restart) makes the propagated tracks meaningless.
 DEFAULT_MAX_TIME_GAP_S = 2.0
 #: Pipeline steps that need LiDAR points or ground truth; online frames have neither.
-OFFLINE_ONLY_TRANSFORMS = ('LoadPointsFromFile', 'LaGSPointsToDepth', 'LaGSLoadOccPanopticGT')
+OFFLINE_ONLY_TRANSFORMS = (
+    'LoadPointsFromFile',
+    'LaGSPointsToDepth',
+    'LaGSLoadOccPanopticGT',
+    'LaGSBuildInstanceLabels',
+)
 #: The image loader of the dataset pipelines and its online replacement (arrays or paths).
 IMAGE_LOADER, ONLINE_IMAGE_LOADER = 'LaGSLoadMultiViewImages', 'LaGSLoadFrameImages'
 #: Pipeline steps that resize the images (then any rig size is accepted).
@@ -101,7 +108,8 @@ class LaGSInferencer(BaseInferencer):
         max_time_gap: seconds; a frame further than this after the previous one starts a new sequence.
         image_size: (H, W) every camera image must have; None: the network input size when the
             pipeline does not resize, else any size equal over the cameras and over a sequence.
-        cfg_options: overrides merged into the config (mmengine ``merge_from_dict``).
+        cfg_options: overrides merged into the config (mmengine ``merge_from_dict``) after
+            ``lags.apis.config_checks.check_cfg_options`` (a key that would be ignored is refused).
         seed: seed of this inferencer's random stream (the test-time Gaussian sampling); None: the
             global torch state at construction.
         show_progress: progress bar in ``__call__``.
@@ -159,7 +167,10 @@ class LaGSInferencer(BaseInferencer):
                 Config(copy.deepcopy(dict(model))) if not isinstance(model, Config) else copy.deepcopy(model)
             )
         if cfg_options:
-            model.merge_from_dict(cfg_options)
+            from .config_checks import merge_cfg_options
+
+            source = self._given_model is None and isinstance(model, Config) and model.filename
+            merge_cfg_options(model, cfg_options, source or 'the config')
         self.fresh_weights = weights is None and self._given_model is None
         super().__init__(model, weights, device, scope='mmdet3d', show_progress=show_progress)
         self.device = torch.device(device)
@@ -267,26 +278,30 @@ class LaGSInferencer(BaseInferencer):
 
         def keep_fusion(_module, _args, output):
             self._probe['fusion'] = output
+            # An association baseline relabels pano_inst in place after the fusion: keep the
+            # query-index ids (query + 1) its instances were built from.
+            self._probe['fused_inst'] = output[0]['pano_inst'].clone() if output else None
 
         self._hooks = [
             self.model.encoder.register_forward_hook(keep_encoder),
             self.model.panoptic_fusion_head.register_forward_hook(keep_fusion),
         ]
         tracker = self.model.runtime_tracker
-        if tracker is not None and not getattr(tracker.update, '_lags_probe', False):
-            original = tracker.update
+        method = _reporting_method(tracker)
+        if method is not None and not getattr(getattr(tracker, method), '_lags_probe', False):
+            original = getattr(tracker, method)
 
-            def update(frame):
+            def report(frame):
                 out = original(frame)
                 probe = getattr(tracker, '_lags_probe_sink', None)
                 if probe is not None:
-                    probe['tracker'] = out
+                    probe[method] = out
                 return out
 
             # Several inferencers over one model share this wrapper; step() points the sink at the
             # inferencer stepping now.
-            update._lags_probe = True
-            tracker.update = update
+            report._lags_probe = True
+            setattr(tracker, method, report)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -301,7 +316,7 @@ class LaGSInferencer(BaseInferencer):
         self._seq_image_size = None
 
     def _sequence_start(self, frame: Mapping, timestamp: float) -> bool:
-        if bool(frame.get('new_sequence', False)) or self._prev_timestamp is None:
+        if sequence_flag(frame) or self._prev_timestamp is None:
             return True
         if timestamp < self._prev_timestamp:
             raise FrameError(
@@ -334,16 +349,22 @@ class LaGSInferencer(BaseInferencer):
             FrameError: the frame is refused (message names the key / camera / value); the state
                 (tracks, ids, previous timestamp) is unchanged.
         """
-        explicit_new = bool(frame.get('new_sequence', False)) if isinstance(frame, Mapping) else False
+        explicit_new = sequence_flag(frame) if isinstance(frame, Mapping) else False
         seq_size = None if explicit_new else self._seq_image_size
         info, size = validate_frame(frame, self.camera_names, self._image_size or seq_size)
         start = self._sequence_start(frame, info['timestamp'])
         info['sequence_start'] = start
-        data = self.pipeline(info)
+        try:
+            data = self.pipeline(info)
+        except OSError as exc:  # an image file the decoder refuses: the loader's message names it
+            raise FrameError(str(exc)) from exc
         tracker = self.model.runtime_tracker
         before = None if tracker is None else dict(vars(tracker))
         if tracker is not None:
-            vars(tracker).update(self._state)
+            # An associator updates its track lists in place: step on a copy, so a failed frame
+            # leaves the saved state as it was.
+            copied = _reporting_method(tracker) == 'associate'
+            vars(tracker).update(copy.deepcopy(self._state) if copied else self._state)
             tracker._lags_probe_sink = self._probe
         self._probe.clear()
         outside_rng = self._get_rng()
@@ -388,7 +409,9 @@ class LaGSInferencer(BaseInferencer):
         return out
 
     def _track_table(self) -> dict[str, np.ndarray]:
-        reported = self._probe.get('tracker')
+        reported = self._probe.get('update')
+        if 'associate' in self._probe:
+            return self._associated_track_table()
         if reported is not None:
             inst = reported.instances
             classes = self.model.panoptic_fusion_head.classes
@@ -411,6 +434,29 @@ class LaGSInferencer(BaseInferencer):
             score=_tensor_np(scores).astype(np.float32),
             box=boxes[:, :7].astype(np.float32),
             velocity=boxes[:, 7:9].astype(np.float32),
+        )
+
+    def _associated_track_table(self) -> dict[str, np.ndarray]:
+        """Tracks of an association baseline: the fused instances (query index + 1 in the fusion's
+        ``pano_inst``) that the associator gave a track id (> 0), with the fusion's class, score and
+        box, in the fusion's order."""
+        fused = self._probe['fusion'][0]
+        ids = np.asarray(self._probe['associate'], np.int64).reshape(-1)
+        before = _tensor_np(self._probe['fused_inst'])
+        values = np.unique(before[before > 0]).astype(np.int64)  # as instances_from_panoptic orders them
+        track_of = dict(zip(values.tolist(), ids.tolist()))
+        query_ids = (_tensor_np(fused['inst_query_idx']).astype(np.int64) + 1).tolist()
+        rows = [i for i, q in enumerate(query_ids) if track_of.get(q, 0) > 0]
+        boxes = fused['inst_boxes']
+        boxes = (
+            _tensor_np(boxes).reshape(-1, boxes.shape[-1]) if boxes.numel() else np.zeros((0, 9), np.float32)
+        )
+        return dict(
+            id=np.array([track_of[query_ids[i]] for i in rows], np.int64),
+            label=_tensor_np(fused['inst_labels']).astype(np.int64)[rows],
+            score=_tensor_np(fused['inst_scores']).astype(np.float32)[rows],
+            box=boxes[rows, :7].astype(np.float32),
+            velocity=boxes[rows, 7:9].astype(np.float32),
         )
 
     def _gaussians(self) -> dict | None:
@@ -468,6 +514,24 @@ class LaGSInferencer(BaseInferencer):
         return super().__call__(inputs, return_datasamples=return_datasamples, batch_size=1, **kwargs)
 
 
+def _reporting_method(tracker: Any) -> str | None:
+    """The tracker method whose output gives a frame's tracks: ``update`` of the runtime tracker
+    (a ``LaGSTrackerOutput``), ``associate`` of an association baseline (``LaGSAssociator``: (K,)
+    track ids of the fused instances); None without a tracker."""
+    if tracker is None:
+        return None
+    from ..models.trackers.associators import LaGSAssociator
+
+    if isinstance(tracker, LaGSAssociator):
+        return 'associate'
+    if not callable(getattr(tracker, 'update', None)):
+        raise TypeError(
+            f'model.runtime_tracker {type(tracker).__name__} has neither update() (a runtime tracker) '
+            'nor is a LaGSAssociator (associate()): LaGSInferencer cannot report its tracks'
+        )
+    return 'update'
+
+
 def scene_frames(infos: Sequence[Mapping], data_root: str) -> list[dict]:
     """Frames of info entries in scene order (scenes in order of first appearance, then ``frame_idx``
     or timestamp), the first of each scene flagged ``new_sequence``."""
@@ -498,7 +562,29 @@ def info_file_frames(ann_file: str, data_root: str | None = None, limit: int | N
         data_root: folder the info file's image paths resolve against; default: the info file's folder.
         limit: at most this many frames (None: all).
     """
+    if limit is not None and limit < 1:
+        # frames[:-1] would drop the last frame without a word, frames[:0] run nothing
+        raise ValueError(f'limit must be a positive number of frames or None (all), got {limit}')
+    root = data_root or osp.dirname(osp.abspath(ann_file))
+    return scene_frames(load_data_list(ann_file), root)[:limit]
+
+
+def load_data_list(ann_file: str) -> list[dict]:
+    """The ``data_list`` of an mmdet3d v2 info file, non-empty.
+
+    Raises:
+        FileNotFoundError / DataFileError: the file is missing or cannot be parsed (named).
+        ValueError: it holds no ``data_list`` list, or an empty one (the file and its keys named).
+    """
     from ..datasets.file_io import load_info_file
 
-    root = data_root or osp.dirname(osp.abspath(ann_file))
-    return scene_frames(load_info_file(ann_file)['data_list'], root)[:limit]
+    data = load_info_file(ann_file)
+    if not isinstance(data, Mapping) or not isinstance(data.get('data_list'), list):
+        keys = sorted(map(str, data)) if isinstance(data, Mapping) else type(data).__name__
+        raise ValueError(
+            f'info file {ann_file} holds no data_list (it has {keys}): expected an mmdet3d v2 info file '
+            'dict(metainfo=..., data_list=[...]) as tools/create_data.py writes'
+        )
+    if not data['data_list']:
+        raise ValueError(f'info file {ann_file} has an empty data_list: no frame to run')
+    return data['data_list']

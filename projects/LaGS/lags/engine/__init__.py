@@ -1,4 +1,5 @@
-"""Training-engine glue: runner, checkpoint loading, bf16 optimiser wrapper, non-finite guard, gloo exit."""
+"""Engine glue: runner, checkpoint loading, bf16 optimiser wrapper, val / test loops with the release's
+precision, non-finite guard, gloo exit."""
 
 from .checkpoint import (
     CheckpointMismatchError,
@@ -8,6 +9,7 @@ from .checkpoint import (
 )
 from .dist import init_dist_any_device, register_exit_grace
 from .hooks import LaGSNonFiniteGuardHook
+from .loops import LaGSTestLoop, LaGSValLoop
 from .nonfinite import LaGSNonFiniteError
 from .optim_wrapper import LaGSBF16OptimWrapper, LaGSNonFiniteGuardMixin, guard_optim_wrapper
 from .param_scheduler import LaGSOneCycleLR
@@ -25,6 +27,8 @@ __all__ = [
     'LaGSNonFiniteGuardMixin',
     'LaGSOneCycleLR',
     'LaGSRunner',
+    'LaGSTestLoop',
+    'LaGSValLoop',
     'guard_optim_wrapper',
     'init_dist_any_device',
     'load_local_checkpoint',

@@ -1,33 +1,44 @@
 """Gaussian-to-voxel feature splatting: eqs. (1)-(2) of the LaGS paper (sec. III-C, stage 12).
 
-What is computed, per batch element and voxel centre ``x = grid_min + (index + 0.5) * voxel_size``,
-over the Gaussians ``i`` that reach it, i.e. whose squared Mahalanobis distance
-``q_i(x) = (x - mu_i)^T Sigma_i^-1 (x - mu_i)`` is at most ``cutoff**2``:
+The release's semantics (``vsplat3d`` / ``aggregate.cu`` and ``GaussianFeatureAggregator`` of
+robot-learning-freiburg/LaGS), per batch element and voxel centre
+``x = grid_min + (index + 0.5) * voxel_size``:
 
-* ``g_i(x) = exp(-q_i(x) / 2)`` (the unnormalised Gaussian),
-* occupancy, eq. (1): ``occ(x) = 1 - prod_i (1 - g_i(x))`` (opacity does not enter eq. (1)),
-* feature, eq. (2): ``feat(x) = occ(x) * sum_i w_i(x) e_i / sum_i w_i(x)`` with
-  ``w_i(x) = alpha_i * N(x | mu_i, Sigma_i)``, the opacity-weighted normalised PDF
-  ``N = (2 pi)^(-3/2) det(Sigma_i)^(-1/2) g_i(x)``. ``(2 pi)^(-3/2)`` cancels in the ratio and
-  ``det(Sigma_i)^(1/2) = s_x s_y s_z``, so ``w_i(x) = alpha_i / (s_x s_y s_z) * g_i(x)`` is used:
-  a small, wide Gaussian weighs less per voxel than a compact one of the same opacity.
+* neighbourhood: Gaussian ``i`` reaches the voxels of the axis-aligned cube ``[c_i - r_i, c_i + r_i]``
+  of voxel indices, clipped to the grid, with the centre voxel
+  ``c_i = clamp(trunc((mu_i - grid_min) / voxel_size), 0, n - 1)`` (a Gaussian outside the grid is
+  moved to the boundary voxel for its cube, but evaluated at its true mean) and the radius
+  ``r_i = max(min_radius, ceil(max_a(scale_multiplier * s_ia / voxel_size_a)))``; both computed in
+  float32 whatever the compute dtype (as the release does; 0.4 m * 3 / 0.4 m is 3 there, 4 in
+  float64). Every cube voxel counts, however many sigma away: there is no Mahalanobis cutoff
+  unless ``cutoff`` asks for one (a speed option, off in the paper configs: it then also drops the
+  cube voxels with ``q_i(x) > cutoff**2``, ``q_i(x) = (x - mu_i)^T Sigma_i^-1 (x - mu_i)``).
+* Gaussians with ``alpha_i <= opacity_threshold`` (release: 0) are dropped before the splat: they
+  give neither weight nor occupancy.
+* ``g_i(x) = exp(-q_i(x) / 2)`` (the unnormalised Gaussian, the kernel's ``power``),
+* occupancy, eq. (1): ``occ(x) = 1 - prod_i (1 - g_i(x))`` (opacity does not enter it),
+* feature, eq. (2): ``feat(x) = occ(x) * sum_i w_i(x) e_i / sum_i w_i(x)`` where
+  ``sum_i w_i(x) > weight_eps`` (release: 1e-8, the float32 kernel's epsilon, in every dtype), else 0,
+  with ``w_i(x) = alpha_i * N(x | mu_i, Sigma_i) = alpha_i (2 pi)^(-3/2) / (s_x s_y s_z) g_i(x)``,
+  the opacity-weighted normalised PDF (a small Gaussian weighs more per voxel than a wide one).
+  A voxel reached only by low-opacity Gaussians has ``occ`` near 1 and ``feat = 0``.
+* side outputs (``return_stats``): density ``sum_i g_i(x)``, the weight sum ``sum_i w_i(x)`` (the
+  kernel's ``prob_sum``) and the ungated average ``sum_i w_i e_i / sum_i w_i``.
 
-A voxel reached by no Gaussian has ``occ = 0`` and ``feat = 0``; a voxel reached only by Gaussians of
-zero opacity has ``occ`` per eq. (1) and ``feat = 0`` (0/0 := 0; the gradient of the undefined
-ratio there is taken as zero). ``Sigma_i = R_i diag(s_i)^2 R_i^T`` with ``R_i`` the rotation of the
-normalised quaternion ``(w, x, y, z)``.
+``Sigma_i = R_i diag(s_i)^2 R_i^T`` with ``R_i`` the rotation of the normalised quaternion
+``(w, x, y, z)``. Contributions are summed per voxel; the gradient of the feature average is zero
+where it is gated off (weight sum <= ``weight_eps``), and the integer structure (cubes, dropped
+Gaussians) has no gradient.
 
-Why it is written here: GaussianFormer-2's op (the one the paper extends) is a CUDA-only occupancy
-splat; mmcv and mmdet3d have none. Cost and memory follow the Gaussians' footprints: each Gaussian is
-bounded by its own tight axis-aligned box (half-extent ``cutoff * sqrt(Sigma_aa)`` along axis ``a``,
-the exact bounding box of its cutoff ellipsoid) whose columns are walked with the z-interval inside
-the ellipsoid solved in closed form (no Gaussians x voxels tensor, no pair x C tensor). Two engines
-compute the same sums on CPU: the chunked pure-PyTorch path here (runs everywhere; a chunk's pairs as
-tensors, C-wide work as CSR sparse products, an explicit backward that recomputes the pairs) and the
-fused CPU kernel of ``csrc/gaussian_splat_cpu.cpp`` (default for CPU tensors, see cpu_kernels.py);
-a third, the Triton kernels of ``lags/ops/triton`` (default for CUDA tensors), walks voxel bricks
-against the Gaussians whose boxes touch them.
-Geometry runs in float32 (float64 if any input is float64), also under autocast.
+Why it is written here: the release's op is CUDA-only; mmcv and mmdet3d have none. Cost and memory
+follow the Gaussians' cubes (no Gaussians x voxels tensor, no pair x C tensor). Three engines compute
+the same sums: the chunked pure-PyTorch path here (runs everywhere; a chunk's pairs as tensors, C-wide
+work as CSR sparse products, an explicit backward that recomputes the pairs), the fused CPU kernel of
+``csrc/gaussian_splat_cpu.cpp`` (default for CPU tensors, see cpu_kernels.py; it walks each cube's
+(x, y) columns, and with a ``cutoff`` solves the z-interval inside the ellipsoid in closed form), and
+the Triton kernels of ``lags/ops/triton`` (default for CUDA tensors), which walk voxel bricks against
+the Gaussians whose cubes touch them. Geometry runs in float32 (float64 if any input is float64),
+also under autocast; the integer structure is float32 always.
 """
 
 from __future__ import annotations
@@ -37,6 +48,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import ModuleType
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -53,17 +65,29 @@ FOOTPRINT_PAD_VOXELS = 1e-4
 CHUNK_ELEMENTS = 1 << 26
 MIN_CHANNELS_PER_PAIR = 64
 #: Smallest standard deviation (metres) accepted, per compute dtype. Why: the backward of the
-#: weight ``alpha / (s_x s_y s_z)`` forms ``alpha / (s_x s_y s_z)**2``, which overflows to inf (then
-#: 0 * inf = NaN) once ``s_x s_y s_z < sqrt(alpha / finfo.max)``. With all three scales equal and
-#: alpha = 1 (its maximum) that is ``s < finfo.max ** (-1/6)``: 3.785e-7 m in float32, 4.21e-52 m
-#: in float64, exactly where the gradients turn non-finite when measured (bisection over isotropic,
-#: rotated and overlapping Gaussians; tests/ops/test_gaussian_splat.py keeps the finding). The
+#: weight scale ``k = c alpha / (s_x s_y s_z)`` (``c = (2 pi)^(-3/2)``) forms
+#: ``c alpha / (s_x s_y s_z)**2``, which overflows to inf (then 0 * inf = NaN) once
+#: ``s_x s_y s_z < sqrt(c alpha / finfo.max)``. With all three scales equal and alpha = 1 (its
+#: maximum) that is ``s < (c / finfo.max) ** (1/6)``: 2.39e-7 m in float32, 2.66e-52 m in float64,
+#: exactly where the gradients turn non-finite when measured (bisection over isotropic, rotated and
+#: overlapping Gaussians; tests/ops/test_gaussian_splat.py keeps the finding). The
 #: forward's own limit (``1 / s**2`` overflowing the precision, zero occupancy at the Gaussian's
 #: centre) lies lower, at 5.4e-20 m in float32. Each bound is that measured limit rounded up to the
 #: next power of ten; the paper's configs never go below 0.1 m (GaussianDecodingHead scale_range).
 MIN_SCALE: dict[torch.dtype, float] = {torch.float32: 1e-6, torch.float64: 1e-51}
 #: Opacities are the alpha of eq. (2): a probability-like weight (the decoding head's sigmoid).
 OPACITY_RANGE = (0.0, 1.0)
+#: (2 pi)^(-3/2), the constant of the normalised 3D Gaussian PDF in the weight of eq. (2); it no
+#: longer cancels in the ratio because the weight sum is compared with ``weight_eps``.
+PDF_NORMALISER = (2.0 * math.pi) ** -1.5
+#: The release's values of the op's options (``GaussianSplatter`` and the configs set them):
+#: cube radius = max(RELEASE_MIN_RADIUS, ceil(RELEASE_SCALE_MULTIPLIER * s_max / voxel)), features
+#: gated off where the weight sum is <= RELEASE_WEIGHT_EPS (the float32 kernel's epsilon),
+#: Gaussians with opacity <= RELEASE_OPACITY_THRESHOLD dropped.
+RELEASE_SCALE_MULTIPLIER = 3.0
+RELEASE_MIN_RADIUS = 1
+RELEASE_WEIGHT_EPS = 1e-8
+RELEASE_OPACITY_THRESHOLD = 0.0
 
 
 def _sparse_csr(crow: Tensor, col: Tensor, values: Tensor, size: tuple[int, int]) -> Tensor:
@@ -99,14 +123,24 @@ class SplatPlan:
     grid_shape: tuple[int, int, int]
     grid_min: Tensor  # (3,) compute dtype
     voxel_size: Tensor  # (3,) compute dtype
-    cutoff: float
+    cutoff: float | None  # None: every voxel of each box counts (the release's cube)
     box_scan: bool = False  # test every voxel of each box (enumerate_box_pairs), not column intervals
     kernel: ModuleType | None = None  # the fused CPU kernel (cpu_kernels.py), or None: PyTorch chunks
 
     @property
+    def cutoff_sq(self) -> float:
+        """``cutoff**2``, inf without a cutoff (every q passes ``q <= cutoff_sq``)."""
+        return math.inf if self.cutoff is None else float(self.cutoff) ** 2
+
+    @property
+    def scans_boxes(self) -> bool:
+        """Whether every voxel of each box is visited (no cutoff: nothing to solve per column)."""
+        return self.box_scan or self.cutoff is None
+
+    @property
     def pair_enumerator(self) -> Callable:
         """(plan, start, stop, means, precision) -> the chunk's pairs, see :func:`enumerate_pairs`."""
-        return enumerate_box_pairs if self.box_scan else enumerate_pairs
+        return enumerate_box_pairs if self.scans_boxes else enumerate_pairs
 
     @property
     def num_voxels(self) -> int:
@@ -120,7 +154,7 @@ def build_plan(
     grid_min: Tensor,
     voxel_size: Tensor,
     grid_shape: tuple[int, int, int],
-    cutoff: float,
+    cutoff: float | None,
     channels: int,
     box_scan: bool = False,
     kernel: ModuleType | None = None,
@@ -131,7 +165,8 @@ def build_plan(
         means: (B, G, 3) centres in metres (only used for the spatial sort).
         lo: (B, G, 3) int64 first voxel index of each footprint box (already clipped to the grid).
         size: (B, G, 3) int64 voxels per axis of each box (0 where the box misses the grid).
-        grid_min, voxel_size: (3,) metres. grid_shape: (X, Y, Z). cutoff: Mahalanobis radius.
+        grid_min, voxel_size: (3,) metres. grid_shape: (X, Y, Z). cutoff: Mahalanobis radius
+            applied inside the boxes, or None (every box voxel counts).
         channels: C, sets the chunk size.
         box_scan: see :func:`splat_with_footprints`.
         kernel: the fused CPU kernel to run the plan with (None: the chunked PyTorch path).
@@ -195,10 +230,11 @@ def _row_split(counts: Tensor) -> tuple[Tensor, Tensor]:
 def enumerate_pairs(plan: SplatPlan, start: int, stop: int, means: Tensor, precision: Tensor):
     """The (Gaussian, voxel) pairs of one chunk with ``q <= cutoff**2``, by exact z-intervals.
 
-    The footprint's (x, y) columns are enumerated; along each column ``q`` is a quadratic in
-    ``dz``, so the voxels inside the ellipsoid form one interval, solved in closed form. Only the
-    voxels of that interval become pairs (each then passes the exact ``q <= cutoff**2`` test), so
-    the work per Gaussian is its columns plus its ellipsoid's voxels, not its whole box.
+    Needs a cutoff. The footprint's (x, y) columns are enumerated; along each column ``q`` is a
+    quadratic in ``dz``, so the voxels inside the ellipsoid form one interval, solved in closed form
+    and clipped to the box's z-range. Only the voxels of that interval become pairs (each then passes
+    the exact ``q <= cutoff**2`` test), so the work per Gaussian is its columns plus its ellipsoid's
+    voxels, not its whole box.
 
     Returns:
         local (P,) chunk-local Gaussian index, flat (P,) voxel index ``b * X*Y*Z + (x*Y + y)*Z + z``,
@@ -222,12 +258,15 @@ def enumerate_pairs(plan: SplatPlan, start: int, stop: int, means: Tensor, preci
     p_zz = p[:, 5]
     lin = p[:, 2] * dx + p[:, 4] * dy
     const = p[:, 0] * dx * dx + 2 * p[:, 1] * dx * dy + p[:, 3] * dy * dy
-    disc = lin * lin - p_zz * (const - plan.cutoff**2)
+    disc = lin * lin - p_zz * (const - plan.cutoff_sq)
     root = torch.sqrt(disc.clamp(min=0))
     z_lo = g_mu[:, 2] + (-lin - root) / p_zz  # metres
     z_hi = g_mu[:, 2] + (-lin + root) / p_zz
-    first = torch.ceil((z_lo - gmin[2]) / vs[2] - 0.5 - FOOTPRINT_PAD_VOXELS).clamp(min=0, max=nz)
-    last = torch.floor((z_hi - gmin[2]) / vs[2] - 0.5 + FOOTPRINT_PAD_VOXELS).clamp(max=nz - 1)
+    z_first = g_lo[:, 2].to(mu.dtype)
+    z_last = z_first + g_size[:, 2].to(mu.dtype) - 1
+    first = torch.maximum(torch.ceil((z_lo - gmin[2]) / vs[2] - 0.5 - FOOTPRINT_PAD_VOXELS), z_first)
+    first = first.clamp(max=nz)
+    last = torch.minimum(torch.floor((z_hi - gmin[2]) / vs[2] - 0.5 + FOOTPRINT_PAD_VOXELS), z_last)
     length = torch.where(disc >= 0, (last - first + 1).clamp(min=0), torch.zeros_like(first)).long()
     dz_first = gmin[2] + (first + 0.5) * vs[2] - g_mu[:, 2]
     first_flat = (
@@ -241,7 +280,7 @@ def enumerate_pairs(plan: SplatPlan, start: int, stop: int, means: Tensor, preci
     q = (per_float[:, 0] * dz + 2 * per_float[:, 1]) * dz + per_float[:, 2]
     offset = torch.stack((per_float[:, 4], per_float[:, 5], dz), 1)
     local, flat = per_int[:, 1], per_int[:, 0] + rank
-    inside = q <= plan.cutoff**2
+    inside = q <= plan.cutoff_sq
     if not bool(inside.all()):  # only rounding at the interval ends can fail the exact test
         keep = torch.nonzero(inside).squeeze(1)
         local, flat, offset, q = local[keep], flat[keep], offset[keep], q[keep]
@@ -249,11 +288,11 @@ def enumerate_pairs(plan: SplatPlan, start: int, stop: int, means: Tensor, preci
 
 
 def enumerate_box_pairs(plan: SplatPlan, start: int, stop: int, means: Tensor, precision: Tensor):
-    """The pairs of one chunk found by testing ``q <= cutoff**2`` at every voxel of each box.
+    """The pairs of one chunk: every voxel of each box, with ``q <= cutoff**2`` if there is a cutoff.
 
-    What a box- or cube-bounded op does (one Mahalanobis test per voxel of the box); kept for
-    ``tools/benchmark_splat.py``, which measures it against :func:`enumerate_pairs`. Same return
-    contract as :func:`enumerate_pairs`.
+    Without a cutoff this is the release's cube (every voxel counts); with one, what a box-bounded op
+    with a Mahalanobis test does (``box_scan``, measured by ``tools/benchmark_splat.py`` against
+    :func:`enumerate_pairs`). Same return contract as :func:`enumerate_pairs`.
     """
     counts = plan.counts[start:stop]
     local, rank = _row_split(counts)
@@ -265,10 +304,12 @@ def enumerate_box_pairs(plan: SplatPlan, start: int, stop: int, means: Tensor, p
     gidx = plan.order[start:stop].index_select(0, local)
     offset = plan.grid_min + (index.to(means.dtype) + 0.5) * plan.voxel_size - means.index_select(0, gidx)
     q = (offset * torch.einsum('pab,pb->pa', precision.index_select(0, gidx), offset)).sum(1)
-    keep = torch.nonzero(q <= plan.cutoff**2).squeeze(1)
     nx, ny, nz = plan.grid_shape
     batch = plan.batch[start:stop].index_select(0, local)
     flat = ((batch * nx + index[:, 0]) * ny + index[:, 1]) * nz + index[:, 2]
+    if plan.cutoff is None:
+        return local, flat, offset, q
+    keep = torch.nonzero(q <= plan.cutoff_sq).squeeze(1)
     return local[keep], flat[keep], offset[keep], q[keep]
 
 
@@ -283,17 +324,19 @@ def _kernel_plan_args(plan: SplatPlan) -> tuple:
     """The plan's integer bookkeeping and grid constants, in the fused kernel's argument order."""
     return (
         plan.order, plan.lo, plan.size, plan.batch, plan.batch_size, list(plan.grid_shape),
-        plan.grid_min.tolist(), plan.voxel_size.tolist(), float(plan.cutoff), FOOTPRINT_PAD_VOXELS,
-        plan.box_scan,
+        plan.grid_min.tolist(), plan.voxel_size.tolist(), plan.cutoff_sq, FOOTPRINT_PAD_VOXELS,
+        plan.scans_boxes,
     )  # fmt: skip
 
 
 def _forward_sums_torch(means, precision, weight_scale, features, plan: SplatPlan):
-    """Per-voxel sums of the forward, chunk by chunk: log_free, zero_factors, denom (V,), numer (V, C)."""
+    """Per-voxel sums of the forward, chunk by chunk: log_free, zero_factors, denom, density (V,),
+    numer (V, C)."""
     total_voxels = plan.batch_size * plan.num_voxels
     log_free = means.new_zeros(total_voxels)  # sum of log(1 - g) over the factors g < 1
     zero_factors = means.new_zeros(total_voxels)  # number of factors with g == 1
     denom = means.new_zeros(total_voxels)  # sum_i w_i
+    density = means.new_zeros(total_voxels)  # sum_i g_i
     numer = means.new_zeros(total_voxels, features.shape[1])  # sum_i w_i e_i, voxel-major
     for start, stop in plan.chunks:
         local, flat, _, q = plan.pair_enumerator(plan, start, stop, means, precision)
@@ -303,6 +346,7 @@ def _forward_sums_torch(means, precision, weight_scale, features, plan: SplatPla
         log_factor, is_zero = _occupancy_factors(g)
         log_free.index_add_(0, flat, log_factor)
         zero_factors.index_add_(0, flat, is_zero)
+        density.index_add_(0, flat, g)
         gidx = plan.order[start:stop]
         w = weight_scale.index_select(0, gidx).index_select(0, local) * g
         denom.index_add_(0, flat, w)
@@ -313,39 +357,52 @@ def _forward_sums_torch(means, precision, weight_scale, features, plan: SplatPla
             _crow_from_counts(per_voxel), local[by_voxel], w[by_voxel], (voxels.numel(), stop - start)
         )
         numer.index_add_(0, voxels, weights @ features[gidx])
-    return log_free, zero_factors, denom, numer
+    return log_free, zero_factors, denom, density, numer
+
+
+def gated_ratio(occ: Tensor, denom: Tensor, weight_eps: float) -> Tensor:
+    """``occ / denom`` where ``denom > weight_eps``, else 0: d feat / d numer of eq. (2) (V,)."""
+    valid = denom > weight_eps
+    return torch.where(valid, occ / torch.where(valid, denom, torch.ones_like(denom)), 0.0)
 
 
 class _GaussianSplatFunction(torch.autograd.Function):
-    """Sparse splat with an explicit backward; inputs are flattened over (B, G)."""
+    """Sparse splat with an explicit backward; inputs are flattened over (B, G).
+
+    Returns occ (B, X, Y, Z), feat (B, C, X, Y, Z) and, without gradients, density and the weight
+    sum (B, X, Y, Z).
+    """
 
     @staticmethod
-    def forward(ctx, means, precision, weight_scale, features, plan: SplatPlan):
+    def forward(ctx, means, precision, weight_scale, features, plan: SplatPlan, weight_eps: float):
         channels = features.shape[1]
         if plan.kernel is not None:
-            log_free, zero_factors, denom, numer = plan.kernel.forward(
+            log_free, zero_factors, denom, density, numer = plan.kernel.forward(
                 means, precision, weight_scale, features, *_kernel_plan_args(plan)
             )
         else:
-            log_free, zero_factors, denom, numer = _forward_sums_torch(
+            log_free, zero_factors, denom, density, numer = _forward_sums_torch(
                 means, precision, weight_scale, features, plan
             )
         occ = torch.where(zero_factors > 0, torch.ones_like(log_free), -torch.expm1(log_free))
-        scale = torch.where(denom > 0, occ / torch.where(denom > 0, denom, torch.ones_like(denom)), 0.0)
-        feat = numer.mul_(scale.unsqueeze(1))  # occ * numer / denom, in place
+        feat = numer.mul_(gated_ratio(occ, denom, weight_eps).unsqueeze(1))  # occ * numer / denom, in place
         nx, ny, nz = plan.grid_shape
-        occ = occ.view(plan.batch_size, nx, ny, nz)
+        volume = (plan.batch_size, nx, ny, nz)
+        occ = occ.view(volume)
         # (B, C, X, Y, Z) as a view of the voxel-major buffer, i.e. torch.channels_last_3d memory
         # format: a transpose copy of the volume would cost more than the splat's feature work.
         feat = feat.view(plan.batch_size, nx, ny, nz, channels).permute(0, 4, 1, 2, 3)
         ctx.plan = plan
+        ctx.weight_eps = weight_eps
         ctx.save_for_backward(
             means, precision, weight_scale, features, log_free, zero_factors, denom, occ, feat
         )
-        return occ, feat
+        density, weight_sum = density.view(volume), denom.clone().view(volume)
+        ctx.mark_non_differentiable(density, weight_sum)
+        return occ, feat, density, weight_sum
 
     @staticmethod
-    def backward(ctx, grad_occ, grad_feat):
+    def backward(ctx, grad_occ, grad_feat, _grad_density, _grad_weight_sum):
         plan: SplatPlan = ctx.plan
         means, precision, weight_scale, features, log_free, zero_factors, denom, occ, feat = ctx.saved_tensors
         bsz, channels = plan.batch_size, features.shape[1]
@@ -361,7 +418,7 @@ class _GaussianSplatFunction(torch.autograd.Function):
         safe_occ = torch.where(occ_flat > 0, occ_flat, torch.ones_like(occ_flat))
         grad_dot_avg = torch.einsum('vc,vc->v', grad_feat, feat) / safe_occ
         # A = occ / denom; dL/dnumer = A * dL/dfeat, dL/ddenom = -A * <dL/dfeat, F>.
-        ratio = torch.where(denom > 0, occ_flat / torch.where(denom > 0, denom, torch.ones_like(denom)), 0.0)
+        ratio = gated_ratio(occ_flat, denom, ctx.weight_eps)
         voxel_terms = _VoxelGradients(
             grad_feat=grad_feat,
             ratio=ratio,
@@ -377,7 +434,7 @@ class _GaussianSplatFunction(torch.autograd.Function):
             grads = _backward_torch(
                 means, precision, weight_scale, features, plan, voxel_terms, ctx.needs_input_grad[:4]
             )
-        return (*(g if need else None for g, need in zip(grads, ctx.needs_input_grad[:4])), None)
+        return (*(g if need else None for g, need in zip(grads, ctx.needs_input_grad[:4])), None, None)
 
 
 @dataclass
@@ -385,7 +442,7 @@ class _VoxelGradients:
     """Per-voxel quantities of the backward, shared by both paths (V = B * X * Y * Z)."""
 
     grad_feat: Tensor  # (V, C) dL/dfeat, voxel-major
-    ratio: Tensor  # (V,) occ / denom (0 where denom = 0)
+    ratio: Tensor  # (V,) occ / denom (0 where denom <= weight_eps)
     grad_denom: Tensor  # (V,) dL/ddenom = -ratio * <dL/dfeat, numer / denom>
     grad_occ_total: Tensor  # (V,) dL/docc through both outputs
     log_free: Tensor  # (V,) sum of log(1 - g) over the factors g < 1
@@ -519,16 +576,84 @@ def cube_footprint(
     grid_min: Tensor,
     voxel_size: Tensor,
     grid_shape: Sequence[int],
-    cutoff: float,
-) -> tuple[Tensor, Tensor]:
-    """The looser bound GaussianFormer-2's op uses, for comparison (tools/benchmark_splat.py).
+    scale_multiplier: float = RELEASE_SCALE_MULTIPLIER,
+    min_radius: int = RELEASE_MIN_RADIUS,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The release's neighbourhood: a cube of voxel indices around each Gaussian's centre voxel.
 
-    A cube of radius ``ceil(cutoff * largest scale / voxel)`` voxels around the centre voxel, clipped
-    to the grid. Args as :func:`tight_footprint`, with ``scales`` (..., 3) in metres; same returns.
+    Computed in float32 whatever the inputs' dtype, as the release does (its radius of a 0.4 m scale
+    at 0.4 m voxels is 3; float64 arithmetic would give 4):
+    centre ``c = clamp(trunc((mu - grid_min) / voxel_size), 0, n - 1)``, radius
+    ``r = max(min_radius, ceil(max_a(s_a * scale_multiplier / voxel_size_a)))``, cube
+    ``[clamp(c - r, 0, n), clamp(c + r + 1, 0, n))`` per axis.
+
+    Args:
+        means: (..., 3) metres. scales: (..., 3) standard deviations, metres.
+        grid_min, voxel_size: (3,) metres. grid_shape: (X, Y, Z).
+        scale_multiplier: sigmas covered by the radius (release: 3). min_radius: voxels (release: 1).
+
+    Returns:
+        lo (..., 3) int64 first voxel, size (..., 3) int64 voxels per axis, centre (..., 3) int64 and
+        radius (...,) int64.
     """
-    radius = torch.ceil(cutoff * scales.max(-1, keepdim=True).values / voxel_size)
-    centre = torch.floor((means - grid_min) / voxel_size)
-    return _clip_box(centre - radius, centre + radius, grid_shape)
+    f32 = torch.float32
+    gmin, vsize = grid_min.to(f32), voxel_size.to(f32)
+    limit = torch.tensor(grid_shape, dtype=torch.int64, device=means.device)
+    centre = torch.trunc((means.detach().to(f32) - gmin) / vsize).clamp(-(2**30), 2**30).long()
+    centre = torch.minimum(centre.clamp(min=0), limit - 1)
+    spread = (scales.detach().to(f32) * scale_multiplier) / vsize
+    radius = torch.ceil(spread.amax(-1)).long().clamp(min=int(min_radius))
+    first = torch.minimum((centre - radius.unsqueeze(-1)).clamp(min=0), limit)
+    stop = torch.minimum((centre + radius.unsqueeze(-1) + 1).clamp(min=0), limit)
+    return first, stop - first, centre, radius
+
+
+def splat_footprints(
+    means: Tensor,
+    scales: Tensor,
+    covariance_diag: Tensor,
+    opacities: Tensor,
+    grid_min: Tensor,
+    voxel_size: Tensor,
+    grid_shape: Sequence[int],
+    cutoff: float | None = None,
+    scale_multiplier: float = RELEASE_SCALE_MULTIPLIER,
+    min_radius: int = RELEASE_MIN_RADIUS,
+    opacity_threshold: float = RELEASE_OPACITY_THRESHOLD,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The boxes :func:`gaussian_splat` splats over: the release's cubes, minus dropped Gaussians.
+
+    With a ``cutoff`` each cube is intersected with the cutoff ellipsoid's bounding box
+    (:func:`tight_footprint`): the same pairs (cube voxels within the cutoff), fewer columns.
+
+    Args:
+        means, scales, covariance_diag: (..., 3) metres / m^2. opacities: (...,).
+        grid_min, voxel_size: (3,) metres. grid_shape: (X, Y, Z). Options: see :func:`gaussian_splat`.
+
+    Returns:
+        lo, size (..., 3) int64 boxes (size 0 for a dropped Gaussian), centre (..., 3) and radius
+        (...,) int64 of the cubes, kept (...,) bool (opacity > opacity_threshold).
+    """
+    lo, size, centre, radius = cube_footprint(
+        means, scales, grid_min, voxel_size, grid_shape, scale_multiplier, min_radius
+    )
+    if cutoff is not None:
+        tight_lo, tight_size = tight_footprint(
+            means, covariance_diag, grid_min, voxel_size, grid_shape, cutoff
+        )
+        stop = torch.minimum(lo + size, tight_lo + tight_size)
+        lo = torch.maximum(lo, tight_lo)
+        size = (stop - lo).clamp(min=0)
+    kept = opacities.detach() > opacity_threshold
+    return lo, size * kept.unsqueeze(-1), centre, radius, kept
+
+
+def pdf_weight_scale(opacities: Tensor, scales: Tensor) -> Tensor:
+    """``alpha (2 pi)^(-3/2) / (s_x s_y s_z)`` (...,) in m^-3: the weight of eq. (2) is this times g.
+
+    The opacity times the normalised PDF's constant (``det(Sigma)^(1/2) = s_x s_y s_z``).
+    """
+    return opacities * PDF_NORMALISER / scales.prod(-1)
 
 
 def _box_from_interval(lower, upper, grid_min, voxel_size, grid_shape):
@@ -558,7 +683,32 @@ def _compute_dtype(tensors: Sequence[Tensor]) -> torch.dtype:
     return torch.float64 if any(t.dtype == torch.float64 for t in tensors) else torch.float32
 
 
-def _check_inputs(means, scales, rotations, opacities, features, grid_shape, cutoff):
+def check_options(cutoff, scale_multiplier, min_radius, weight_eps, opacity_threshold) -> None:
+    """Clear errors for bad option values (each named)."""
+    if cutoff is not None and not (
+        isinstance(cutoff, int | float)
+        and not isinstance(cutoff, bool)
+        and math.isfinite(cutoff)
+        and cutoff > 0
+    ):
+        raise ValueError(f'gaussian_splat: cutoff must be None or a positive finite number, got {cutoff!r}')
+    if not (
+        isinstance(scale_multiplier, int | float) and math.isfinite(scale_multiplier) and scale_multiplier > 0
+    ):
+        raise ValueError(
+            f'gaussian_splat: scale_multiplier must be a positive number, got {scale_multiplier!r}'
+        )
+    if isinstance(min_radius, bool) or not isinstance(min_radius, int) or min_radius < 0:
+        raise ValueError(f'gaussian_splat: min_radius must be an int >= 0 (voxels), got {min_radius!r}')
+    if not (isinstance(weight_eps, int | float) and math.isfinite(weight_eps) and weight_eps >= 0):
+        raise ValueError(f'gaussian_splat: weight_eps must be a finite number >= 0, got {weight_eps!r}')
+    if not (isinstance(opacity_threshold, int | float) and math.isfinite(opacity_threshold)):
+        raise ValueError(
+            f'gaussian_splat: opacity_threshold must be a finite number, got {opacity_threshold!r}'
+        )
+
+
+def _check_inputs(means, scales, rotations, opacities, features, grid_shape):
     named = (
         ('means', means, 3), ('scales', scales, 3), ('rotations', rotations, 4),
         ('opacities', opacities, None), ('features', features, -1),
@@ -584,8 +734,6 @@ def _check_inputs(means, scales, rotations, opacities, features, grid_shape, cut
         raise ValueError(f'gaussian_splat: means must have shape (B, G, 3), got {tuple(means.shape)}')
     if len(grid_shape) != 3 or any(isinstance(n, bool) or int(n) != n or n < 1 for n in grid_shape):
         raise ValueError(f'gaussian_splat: grid_shape must be 3 positive ints (X, Y, Z), got {grid_shape!r}')
-    if not (isinstance(cutoff, int | float) and math.isfinite(cutoff) and cutoff > 0):
-        raise ValueError(f'gaussian_splat: cutoff must be a positive finite number, got {cutoff!r}')
     if means.shape[1] == 0:
         return  # no Gaussians: no values to check
     dtype = _compute_dtype([t for _, t, _ in named])
@@ -632,6 +780,17 @@ def _check_inputs(means, scales, rotations, opacities, features, grid_shape, cut
         )
 
 
+class SplatStats(NamedTuple):
+    """Side outputs of :func:`gaussian_splat` (``return_stats=True``), without gradients."""
+
+    density: Tensor  # (B, X, Y, Z) sum_i g_i
+    weight_sum: Tensor  # (B, X, Y, Z) sum_i w_i (the release's prob_sum)
+    features_ungated: Tensor  # (B, C, X, Y, Z) sum_i w_i e_i / sum_i w_i (0 where gated off)
+    centre: Tensor  # (B, G, 3) int64 centre voxel of each cube (x, y, z)
+    radius: Tensor  # (B, G) int64 cube radius in voxels
+    kept: Tensor  # (B, G) bool: opacity > opacity_threshold
+
+
 def gaussian_splat(
     means: Tensor,
     scales: Tensor,
@@ -641,10 +800,15 @@ def gaussian_splat(
     grid_min: Sequence[float] | Tensor,
     voxel_size: Sequence[float] | Tensor,
     grid_shape: Sequence[int],
-    cutoff: float = 3.0,
+    cutoff: float | None = None,
     *,
+    scale_multiplier: float = RELEASE_SCALE_MULTIPLIER,
+    min_radius: int = RELEASE_MIN_RADIUS,
+    weight_eps: float = RELEASE_WEIGHT_EPS,
+    opacity_threshold: float = RELEASE_OPACITY_THRESHOLD,
     backend: str | None = None,
-) -> tuple[Tensor, Tensor]:
+    return_stats: bool = False,
+) -> tuple[Tensor, Tensor] | tuple[Tensor, Tensor, SplatStats]:
     """Splats feature-bearing 3D Gaussians into a voxel grid (paper eqs. (1)-(2), see module doc).
 
     Args:
@@ -659,26 +823,35 @@ def gaussian_splat(
             ``grid_min + (index + 0.5) * voxel_size``.
         voxel_size: (3,) metres.
         grid_shape: (X, Y, Z) voxels per axis.
-        cutoff: Mahalanobis radius beyond which a Gaussian does not contribute (3 = 3 sigma).
+        cutoff: None (the release): every voxel of a Gaussian's cube counts. A number: also drop the
+            cube voxels beyond this Mahalanobis radius (3 = 3 sigma): fewer pairs, faster, not the
+            release's numbers.
+        scale_multiplier: cube radius in sigmas (release 3). min_radius: smallest cube radius in
+            voxels (release 1).
+        weight_eps: the feature average is 0 where the weight sum is <= this (release 1e-8).
+        opacity_threshold: Gaussians with opacity <= this are dropped (release 0).
         backend: ``'auto'`` (for CPU tensors the fused CPU kernel where it builds, else the
             chunked PyTorch path; for CUDA tensors the Triton engine where ``triton`` imports, else
             the chunked PyTorch path), ``'cpp'`` (the fused CPU kernel, error if unavailable),
             ``'triton'`` (CUDA tensors, or CPU tensors under ``TRITON_INTERPRET=1``) or ``'torch'``;
             None reads the ``LAGS_SPLAT_BACKEND`` environment variable (default auto).
+        return_stats: also return a :class:`SplatStats` (density, weight sum, ungated features and
+            the per-Gaussian integer structure; no gradients).
 
     Returns:
-        occ (B, X, Y, Z) in [0, 1] and feat (B, C, X, Y, Z); float64 if any input is float64,
-        otherwise float32 (bf16/fp16 inputs are upcast; autocast is disabled inside). ``feat`` comes
-        in ``torch.channels_last_3d`` memory format (a view of the voxel-major accumulator; conv3d
-        takes it as is, ``.contiguous()`` gives the default layout). Both are differentiable with
-        respect to all five input tensors.
+        occ (B, X, Y, Z) in [0, 1] and feat (B, C, X, Y, Z) (and the stats); float64 if any input is
+        float64, otherwise float32 (bf16/fp16 inputs are upcast; autocast is disabled inside).
+        ``feat`` comes in ``torch.channels_last_3d`` memory format (a view of the voxel-major
+        accumulator; conv3d takes it as is, ``.contiguous()`` gives the default layout). Both are
+        differentiable with respect to all five input tensors.
 
     Raises:
         TypeError / ValueError: naming the input, its dtype and shape or offending range: a
             non-float or misshaped tensor, NaN / inf in any input, scales below ``MIN_SCALE``,
-            opacities outside [0, 1], zero-norm rotations, a bad grid or cutoff.
+            opacities outside [0, 1], zero-norm rotations, a bad grid or option value.
     """
-    _check_inputs(means, scales, rotations, opacities, features, grid_shape, cutoff)
+    _check_inputs(means, scales, rotations, opacities, features, grid_shape)
+    check_options(cutoff, scale_multiplier, min_radius, weight_eps, opacity_threshold)
     grid_shape = tuple(int(n) for n in grid_shape)
     inputs = (means, scales, rotations, opacities, features)
     dtype = _compute_dtype(inputs)
@@ -692,13 +865,22 @@ def gaussian_splat(
         # splat_with_footprints casts them for the other engines.
         means, scales, rotations, opacities = (t.to(dtype) for t in inputs[:4])
         precision, cov_diag = gaussian_precision(scales, rotations)
-        weight_scale = opacities / scales.prod(-1)  # det(Sigma)^(1/2) = s_x s_y s_z
+        weight_scale = pdf_weight_scale(opacities, scales)
         with torch.no_grad():
-            lo, size = tight_footprint(means, cov_diag, grid_min_t, voxel_size_t, grid_shape, float(cutoff))
-        return splat_with_footprints(
-            means, precision, weight_scale, features, lo, size, grid_min_t, voxel_size_t, grid_shape, cutoff,
-            backend=backend,
+            lo, size, centre, radius, kept = splat_footprints(
+                means, scales, cov_diag, opacities, grid_min_t, voxel_size_t, grid_shape, cutoff,
+                scale_multiplier, min_radius, opacity_threshold,
+            )  # fmt: skip
+        occ, feat, density, weight_sum = _splat(
+            means, precision, weight_scale, features, lo, size, grid_min_t, voxel_size_t, grid_shape,
+            cutoff, weight_eps=weight_eps, backend=backend,
         )  # fmt: skip
+    if not return_stats:
+        return occ, feat
+    with torch.no_grad():
+        valid = (weight_sum > weight_eps).unsqueeze(1)
+        ungated = torch.where(valid, feat / torch.where(valid, occ.unsqueeze(1), 1.0), 0.0)
+    return occ, feat, SplatStats(density, weight_sum, ungated, centre, radius, kept)
 
 
 def _engine(backend: str, device: torch.device) -> str:
@@ -737,39 +919,57 @@ def splat_with_footprints(
     grid_min: Tensor,
     voxel_size: Tensor,
     grid_shape: tuple[int, int, int],
-    cutoff: float,
+    cutoff: float | None,
     box_scan: bool = False,
     backend: str | None = None,
+    weight_eps: float = RELEASE_WEIGHT_EPS,
 ) -> tuple[Tensor, Tensor]:
-    """The splat given per-Gaussian footprint boxes (the dispatch point of the op).
+    """The splat given per-Gaussian footprint boxes (the public dispatch point of the op).
 
-    Every box must contain all voxel centres within ``cutoff`` of its Gaussian; a larger box gives
-    the same result at a higher cost (tools/benchmark_splat.py passes cube boxes to measure that).
+    Without a cutoff every voxel of each box counts (the release's cube, :func:`cube_footprint`);
+    with one, only the box voxels within ``cutoff`` of the Gaussian, so a box larger than the
+    cutoff ellipsoid's bounding box gives the same result at a higher cost
+    (tools/benchmark_splat.py passes cube boxes to measure that).
 
     Args:
         means: (B, G, 3) metres. precision: (B, G, 3, 3) Sigma^-1 in m^-2.
-        weight_scale: (B, G) ``alpha / (s_x s_y s_z)`` in m^-3. features: (B, G, C), the dtype of
-            ``means`` or a lower-precision float (cast to it, except by the Triton engine, which
-            reads bf16 / fp16 as is and accumulates in the dtype of ``means``).
-        lo, size: (B, G, 3) int64 footprint boxes (see :func:`tight_footprint`).
-        grid_min, voxel_size: (3,) metres. grid_shape: (X, Y, Z). cutoff: Mahalanobis radius.
-        box_scan: False (default): walk each box's (x, y) columns and solve the z-interval inside
-            the cutoff ellipsoid in closed form. True: test every voxel of the box, as a box- or
-            cube-bounded op does (same result, more work; ``tools/benchmark_splat.py`` measures it).
-            The Triton engine tests every voxel of each brick a box touches either way.
+        weight_scale: (B, G) ``alpha (2 pi)^(-3/2) / (s_x s_y s_z)`` in m^-3. features: (B, G, C),
+            the dtype of ``means`` or a lower-precision float (cast to it, except by the Triton
+            engine, which reads bf16 / fp16 as is and accumulates in the dtype of ``means``).
+        lo, size: (B, G, 3) int64 footprint boxes (see :func:`cube_footprint`, :func:`tight_footprint`).
+        grid_min, voxel_size: (3,) metres. grid_shape: (X, Y, Z). cutoff: Mahalanobis radius or None.
+        box_scan: with a cutoff, False (default): walk each box's (x, y) columns and solve the
+            z-interval inside the cutoff ellipsoid in closed form. True: test every voxel of the box
+            (same result, more work; ``tools/benchmark_splat.py`` measures it). Without a cutoff
+            every box voxel is visited anyway. The Triton engine tests every voxel of each brick a
+            box touches either way.
         backend: see :func:`gaussian_splat`.
+        weight_eps: the feature average is 0 where the weight sum is <= this.
 
     Returns:
         occ (B, X, Y, Z), feat (B, C, X, Y, Z).
     """
+    occ, feat, _, _ = _splat(
+        means, precision, weight_scale, features, lo, size, grid_min, voxel_size, grid_shape, cutoff,
+        box_scan=box_scan, backend=backend, weight_eps=weight_eps,
+    )  # fmt: skip
+    return occ, feat
+
+
+def _splat(
+    means, precision, weight_scale, features, lo, size, grid_min, voxel_size, grid_shape, cutoff,
+    box_scan=False, backend=None, weight_eps=RELEASE_WEIGHT_EPS,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
+    """:func:`splat_with_footprints` plus density and weight sum (B, X, Y, Z), without gradients."""
     bsz, num, channels = features.shape
     backend = _engine(resolve_backend(backend), means.device)
     if backend == 'triton':
         if features.dtype not in (torch.float16, torch.bfloat16) or means.dtype != torch.float32:
             features = features.to(means.dtype)
         return triton_engine.splat_triton(
-            means, precision, weight_scale, features, lo, size, grid_min, voxel_size, grid_shape, cutoff
-        )
+            means, precision, weight_scale, features, lo, size, grid_min, voxel_size, grid_shape, cutoff,
+            weight_eps=weight_eps,
+        )  # fmt: skip
     features = features.to(means.dtype)
     if backend == 'cpp' and means.device.type != 'cpu':
         raise ValueError(
@@ -778,13 +978,13 @@ def splat_with_footprints(
     kernel = None
     if backend != 'torch' and means.device.type == 'cpu':
         kernel = load_splat_kernel(required=backend == 'cpp')
-    plan = build_plan(
-        means, lo, size, grid_min, voxel_size, grid_shape, float(cutoff), channels, box_scan, kernel
-    )
+    cutoff = None if cutoff is None else float(cutoff)
+    plan = build_plan(means, lo, size, grid_min, voxel_size, grid_shape, cutoff, channels, box_scan, kernel)
     return _GaussianSplatFunction.apply(
         means.reshape(bsz * num, 3).contiguous(),
         precision.reshape(bsz * num, 3, 3).contiguous(),
         weight_scale.reshape(bsz * num).contiguous(),
         features.reshape(bsz * num, channels).contiguous(),
         plan,
+        float(weight_eps),
     )

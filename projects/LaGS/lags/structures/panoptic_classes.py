@@ -36,7 +36,9 @@ class PanopticClasses:
     """Thing / stuff / free classes of a dataset and the classes of the semantic-query logits.
 
     Attributes:
-        thing: dataset class of each instance-query logit (nuScenes: 1..10).
+        thing: dataset class of each instance-query logit, in logit order (the released nuScenes
+            models: (4, 10, 3, 9, 6, 2, 7, 5, 8, 1), the detection order car, truck, bus, trailer,
+            motorcycle, bicycle, pedestrian, construction vehicle, traffic cone, barrier).
         stuff: the amorphous classes (nuScenes: 0, 11..16).
         free: the free class (nuScenes: 17).
         semantic: dataset class of each semantic-query logit, in logit order. ``None`` (the default)

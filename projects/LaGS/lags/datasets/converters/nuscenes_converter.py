@@ -81,6 +81,7 @@ def create_nuscenes_panoptic_infos(
     grid_shape: Sequence[int] = (200, 200, 16),
     occ_range: Sequence[float] = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4),
     show_progress: bool = True,
+    instance_max_distance: float = 100.0,
 ) -> dict[str, str]:
     """Convert a nuScenes release (devkit tables) plus Occ3D labels; returns {split: info path}.
 
@@ -96,6 +97,8 @@ def create_nuscenes_panoptic_infos(
             moved into it for the assignment (infos keep LiDAR-frame boxes).
         grid_shape, occ_range: the Occ3D grid (voxel centres at ``min + (i + 0.5) * size``).
         show_progress: mmengine progress bar.
+        instance_max_distance: metres; a thing voxel that overlaps no box of its class takes the
+            nearest one only within this distance (the release's 100), else no instance.
     """
     from mmengine.utils import ProgressBar
     from nuscenes.nuscenes import NuScenes
@@ -199,9 +202,17 @@ def create_nuscenes_panoptic_infos(
                     if occ[k].shape != grid_shape:
                         raise ValueError(f'{src}: {k} has shape {occ[k].shape}, expected {grid_shape}')
                 boxes_occ = boxes_in_frame(boxes_l, lidar2ego) if occ_frame == 'ego' else boxes_l
+                # the release's rule (box_assignment.py), with all annotated boxes of the frame
                 inst = assign_instance_ids(
-                    occ['semantics'], boxes_occ, labels, ids, thing_ids, grid_min, voxel_size
-                )
+                    occ['semantics'],
+                    boxes_occ,
+                    labels,
+                    ids,
+                    thing_ids,
+                    grid_min,
+                    voxel_size,
+                    max_distance=instance_max_distance,
+                ).astype(np.int32)
                 os.makedirs(osp.join(out_dir, osp.dirname(occ_rel)), exist_ok=True)
                 np.savez_compressed(osp.join(out_dir, occ_rel), **{**occ, 'instances': inst})
                 data_list.append(

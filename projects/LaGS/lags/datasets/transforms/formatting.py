@@ -29,6 +29,8 @@ DEFAULT_META_KEYS: tuple[str, ...] = (
     'lidar2grid',
     'grid2img',
     'grid2cam',
+    'img2grid',
+    'cam2grid',
     'grid2global',
     'cam2img',
     'lidar2cam',

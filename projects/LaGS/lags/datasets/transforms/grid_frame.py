@@ -8,6 +8,12 @@ so the model never converts frames itself:
 - ``grid_frame``: ``'lidar'`` or ``'ego'`` (the model checks it equals ``model.grid.frame``);
 - ``lidar2grid`` (4, 4): identity or ``lidar2ego``;
 - ``grid2cam`` / ``grid2img`` (N, 4, 4): ``lidar2cam`` / ``lidar2img`` times ``inv(lidar2grid)``;
+- ``img2grid`` (N, 4, 4): ``inv(grid2img)`` in float64, the lifting's ``image_to_ego`` (the released
+  ``inv(K' @ lidar2cam @ inv(lidar2ego))``: each camera through its own ego pose at its own timestamp,
+  as the infos' ``lidar2cam`` is; the model rounds it to float32 once, as the release does);
+- ``cam2grid`` (N, 4, 4): the static calibrated camera -> grid frame, ``cam2ego`` (``'ego'``) or
+  ``inv(lidar2ego) @ cam2ego`` (``'lidar'``), for the depth net's camera vector (results without
+  ``cam2ego`` use ``lidar2ego @ inv(lidar2cam)``, as ``LaGSLoadMultiViewImages`` does for Waymo);
 - ``grid2global`` (4, 4): the grid frame's pose (``ego2global [@ lidar2ego]``), for tracking;
 - ``gt_bboxes_3d``: the boxes moved into the grid frame (``LiDARInstance3DBoxes`` keep their type;
   for ``'lidar'`` they are unchanged).
@@ -59,11 +65,18 @@ class LaGSGridFrame(BaseTransform):
         lidar2ego = (
             _matrix(results, 'lidar2ego', (4, 4)) if results.get('lidar2ego') is not None else np.eye(4)
         )
+        cam2ego = (
+            _matrix(results, 'cam2ego', (4, 4))
+            if results.get('cam2ego') is not None
+            else lidar2ego @ np.linalg.inv(lidar2cam)
+        )
         results['grid_frame'] = self.frame
         if self.frame == 'lidar':
             results['lidar2grid'] = np.eye(4)
             results['grid2img'] = lidar2img.copy()
             results['grid2cam'] = lidar2cam.copy()
+            results['img2grid'] = np.linalg.inv(lidar2img)
+            results['cam2grid'] = np.linalg.inv(lidar2ego) @ cam2ego
             if ego2global is not None:
                 # torch float64 matmul, as the tracker's pose arithmetic
                 pose = torch.from_numpy(ego2global) @ torch.from_numpy(lidar2ego)
@@ -73,6 +86,8 @@ class LaGSGridFrame(BaseTransform):
         results['lidar2grid'] = lidar2ego
         results['grid2img'] = lidar2img @ grid2lidar
         results['grid2cam'] = lidar2cam @ grid2lidar
+        results['img2grid'] = np.linalg.inv(results['grid2img'])
+        results['cam2grid'] = cam2ego.copy()
         if ego2global is not None:
             results['grid2global'] = ego2global.copy()
         self._move_boxes(results, lidar2ego)

@@ -51,7 +51,9 @@ class LaGSLoadMultiViewImages(BaseTransform):
 
     Added keys (N cameras in ``camera_names`` order, all matrices float64):
 
-    - ``img``: (N, H, W, 3) uint8 (float32 if ``to_float32``), mmcv channel order (BGR by default);
+    - ``img``: (N, H, W, 3) uint8 (float32 if ``to_float32``), channels **B, G, R** (mmcv's order,
+      the release's ``LoadImages(mode='bgr')``; the data preprocessor does not flip them, so the
+      network sees B, G, R, docs/frontend.md);
     - ``img_path``: list of N paths; ``cam_names``: list of N names; ``num_views``: N;
     - ``img_shape``, ``ori_shape``, ``pad_shape``: (H, W);
     - ``cam2img``: (N, 4, 4) intrinsics of the original images;
@@ -108,7 +110,8 @@ class LaGSLoadMultiViewImages(BaseTransform):
             path = info['img_path']
             raw = read_bytes(path, self.backend_args, f'{where}: {cam} image')
             try:
-                img = mmcv.imfrombytes(raw, flag=self.color_type)
+                # B, G, R whatever mmcv's global decoding backend (the network's channel order)
+                img = mmcv.imfrombytes(raw, flag=self.color_type, channel_order='bgr')
             except Exception as e:  # decoders raise their own types (cv2.error, PIL errors)
                 raise OSError(f'{where}: could not decode image {path} ({type(e).__name__}: {e})') from e
             if img is None:

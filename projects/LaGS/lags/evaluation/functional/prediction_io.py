@@ -1,15 +1,22 @@
 """Prediction files for offline evaluation: ``<pred_dir>/<scene>/<token>.npz``.
 
-Each file holds ``pano_sem`` (class per voxel) and ``pano_inst`` (track id per voxel, 0 = none,
-consistent within the scene), integer arrays over the GT grid. Written by
-``Occ4DPanopticMetric(save_dir=...)``, read by ``tools/eval_predictions.py``.
+Each file holds ``pano_sem`` (class per voxel) and ``pano_inst`` (track id per voxel, consistent
+within the scene), integer arrays over the GT grid. Written by ``Occ4DPanopticMetric(save_dir=...)``,
+read by ``tools/eval_predictions.py``.
 
 The axis order of the stored arrays is a *layout*, which the reader must be told (it is never
 guessed from the shapes: with X == Y a transposed grid has the right shape):
 
 - ``'ours'``: [X, Y, Z], the GT grid's order (200 x 200 x 16 on Occ3D). Files we write also carry
   a marker key ``layout`` holding the axis string ``'XYZ'``.
-- ``'official'``: [Z, Y, X], the order of the authors' release (no marker).
+- ``'official'``: [Z, Y, X], the order of the authors' release (no marker), int64 arrays, plus the
+  strings ``sample_id`` and ``sequence_id`` (``data/prediction/occupancy.py`` ``PanopticOccupancy``).
+
+Instance ids differ by one between the two conventions: this package marks "no instance" with 0 and
+numbers instances from 1; the release marks it with -1 and numbers from 0 (track 0 is the first
+detection query of a scene, a valid instance). Release id k is our id k + 1
+(:func:`from_official_ids` / :func:`to_official_ids`), so no id collides with "no instance" and a
+file read and written back is unchanged.
 
 A file with a marker is read only under the layout it names, so a file whose writer recorded
 another axis order is caught even where the shapes cannot tell (X == Y, or a cube).
@@ -64,6 +71,40 @@ def stored_shape(grid_shape: tuple[int, ...], layout: str) -> tuple[int, ...]:
 
 #: "No instance" in the authors' release files (ours is 0, the id of no instance everywhere).
 OFFICIAL_NO_INSTANCE = -1
+#: Our id of "no instance" (instance ids are positive).
+NO_INSTANCE = 0
+#: The release's string keys of a prediction file.
+SAMPLE_ID_KEY, SEQUENCE_ID_KEY = 'sample_id', 'sequence_id'
+
+
+def to_official_ids(pano_inst: np.ndarray) -> np.ndarray:
+    """Our instance ids (0 = none, ids from 1) -> the release's (-1 = none, ids from 0), int64.
+
+    Raises:
+        ValueError: negative ids (not ours).
+    """
+    inst = np.asarray(pano_inst).astype(np.int64)
+    if (inst < NO_INSTANCE).any():
+        raise ValueError(
+            f'{PRED_INST_KEY} holds negative ids {np.unique(inst[inst < NO_INSTANCE])[:5].tolist()}: '
+            f'ours are {NO_INSTANCE} (no instance) or positive'
+        )
+    return np.where(inst == NO_INSTANCE, OFFICIAL_NO_INSTANCE, inst - 1)
+
+
+def from_official_ids(pano_inst: np.ndarray) -> np.ndarray:
+    """The release's instance ids (-1 = none, ids from 0) -> ours (0 = none, ids from 1), int64.
+
+    Raises:
+        ValueError: ids below -1.
+    """
+    inst = np.asarray(pano_inst).astype(np.int64)
+    if (inst < OFFICIAL_NO_INSTANCE).any():
+        raise ValueError(
+            f'{PRED_INST_KEY} holds ids {np.unique(inst[inst < OFFICIAL_NO_INSTANCE])[:5].tolist()} below '
+            f'{OFFICIAL_NO_INSTANCE} (the release marks no instance with -1)'
+        )
+    return np.where(inst == OFFICIAL_NO_INSTANCE, NO_INSTANCE, inst + 1)
 
 
 def _layout_axes(layout: str) -> str:
@@ -87,16 +128,22 @@ def save_prediction(
     pano_inst: np.ndarray | torch.Tensor,
     *,
     layout: str = 'ours',
+    sample_id: str | None = None,
+    sequence_id: str | None = None,
 ) -> None:
-    """Writes one frame's prediction (compressed .npz; the arrays keep their dtypes).
+    """Writes one frame's prediction (compressed .npz).
 
     Args:
         path: the .npz file (parent folders are created).
         pano_sem: (X, Y, Z) class per voxel.
-        pano_inst: (X, Y, Z) track id per voxel (0 = none; the official release uses -1).
-        layout: ``'ours'`` stores [X, Y, Z] with the ``layout`` marker; ``'official'`` stores
-            [Z, Y, X] without a marker and no instance as -1, as the authors' release
-            (:func:`load_prediction` reads both).
+        pano_inst: (X, Y, Z) our track id per voxel (0 = none, ids from 1).
+        layout: ``'ours'`` stores [X, Y, Z] as given (dtypes kept) with the ``layout`` marker;
+            ``'official'`` stores what the authors' release writes: int64 [Z, Y, X] arrays without a
+            marker, ids in the release's convention (:func:`to_official_ids`: -1 = none, our id k
+            stored as k - 1) and the strings ``sample_id`` / ``sequence_id``
+            (:func:`load_prediction` reads both layouts).
+        sample_id / sequence_id: the official layout's strings (default: the file's stem and its
+            folder's name, as ``<sequence_id>/<sample_id>.npz``); unused for ``'ours'``.
     """
     axes = _layout_axes(layout)
     sem = _as_integer_array(PRED_SEM_KEY, pano_sem)
@@ -112,9 +159,12 @@ def save_prediction(
         np.savez_compressed(path, **{PRED_SEM_KEY: sem, PRED_INST_KEY: inst, LAYOUT_KEY: marker})
         return
     to_stored = [GRID_AXES.index(axis) for axis in axes]  # grid axis of each stored axis
-    sem, inst = (np.ascontiguousarray(a.transpose(to_stored)) for a in (sem, inst))
-    inst = np.where(inst == 0, OFFICIAL_NO_INSTANCE, inst).astype(np.promote_types(inst.dtype, np.int8))
-    np.savez_compressed(path, **{PRED_SEM_KEY: sem, PRED_INST_KEY: inst})
+    sem, inst = (np.ascontiguousarray(a.transpose(to_stored)) for a in (sem.astype(np.int64), inst))
+    strings = {
+        SAMPLE_ID_KEY: np.array(str(path.stem if sample_id is None else sample_id)),
+        SEQUENCE_ID_KEY: np.array(str(path.parent.name if sequence_id is None else sequence_id)),
+    }
+    np.savez_compressed(path, **{PRED_SEM_KEY: sem, PRED_INST_KEY: to_official_ids(inst), **strings})
 
 
 def load_prediction(
@@ -132,7 +182,8 @@ def load_prediction(
 
     Returns:
         (pano_sem, pano_inst), integer arrays in [X, Y, Z] order whatever the stored layout;
-        ``pano_inst`` 0 = no instance (an official file's -1 becomes 0).
+        ``pano_inst`` in our convention, 0 = no instance: an official file's ids are shifted
+        (:func:`from_official_ids`: -1 -> 0, release id k -> k + 1, so its track 0 stays an instance).
 
     Raises:
         ValueError: an unknown ``layout``.
@@ -192,15 +243,15 @@ def load_prediction(
             )
         if inst.size and not (inst == OFFICIAL_NO_INSTANCE).any() and (inst == 0).any():
             # Every real frame has voxels without an instance (free, stuff): a file without a single
-            # -1 but with 0s used 0 for "no instance", which read as the release's ids would turn all
-            # of those voxels into one object.
+            # -1 but with 0s used 0 for "no instance", which read as the release's ids (0 is a valid
+            # track) would turn all of those voxels into one object.
             raise PredictionFileError(
                 f'prediction file {path}: {PRED_INST_KEY} has no {OFFICIAL_NO_INSTANCE} anywhere but '
                 f'{int((inst == 0).sum())} zeros: the release marks no instance with '
                 f'{OFFICIAL_NO_INSTANCE}, so this file looks written with 0 = no instance (layout '
                 "'ours' without its marker?)"
             )
-        arrays[1] = np.where(inst == OFFICIAL_NO_INSTANCE, 0, inst)
+        arrays[1] = from_official_ids(inst)
     to_grid = [axes.index(axis) for axis in GRID_AXES]  # stored axis of each grid axis
     if to_grid != list(range(len(axes))):
         arrays = [np.ascontiguousarray(array.transpose(to_grid)) for array in arrays]

@@ -92,9 +92,10 @@ class Occ4DPanopticMetric(BaseMetric):
         save_dir: if given, every prediction is also written to
             ``<save_dir>/<scene_token>/<token>.npz`` (``pano_sem``, ``pano_inst``), the format of
             ``tools/eval_predictions.py``; each rank writes its own samples.
-        save_layout: ``'ours'`` ([X, Y, Z]) or ``'official'`` ([Z, Y, X], -1 = no instance: the
-            authors' release, so their evaluation scores our predictions); see
-            :func:`lags.evaluation.functional.prediction_io.save_prediction`.
+        save_layout: ``'ours'`` ([X, Y, Z]) or ``'official'`` (the authors' release, so their
+            evaluation scores our predictions: int64 [Z, Y, X], -1 = no instance, ids from 0, i.e.
+            our track id k stored as k - 1, plus ``sample_id`` = token and ``sequence_id`` =
+            scene_token); see :func:`lags.evaluation.functional.prediction_io.save_prediction`.
         collect_device, prefix, collect_dir: as in mmengine's ``BaseMetric``.
     """
 
@@ -191,6 +192,8 @@ class Occ4DPanopticMetric(BaseMetric):
                     sample['pred_pano_sem'],
                     sample['pred_pano_inst'],
                     layout=self.save_layout,
+                    sample_id=str(token),
+                    sequence_id=str(scene),
                 )
             self.results.append(dict(scene_token=scene, frame_idx=int(frame_idx), token=token, states=states))
 

@@ -18,6 +18,7 @@ from ..encoders.encoder_output import EncoderOutput
 from ..losses.depth_loss import pad_depth_like_images
 from ..trackers.associators import LaGSAssociator, instances_from_panoptic, relabel
 from ..trackers.pf_track_refiner_loss import grid_pose
+from ..trackers.runtime_tracker import LaGSTrackFrame
 from ..trackers.track_instances import LaGSTrackInstances
 from ..utils import inject_shared
 
@@ -96,9 +97,10 @@ class LaGS(Base3DDetector):
 
     - inference runs frame by frame (batch 1, scenes in order: ``LaGSSceneSequentialSampler``); the
       runtime tracker is reset by the data (``sequence_start``), propagates the previous frame's
-      tracks (predicted motion, ego compensation) as extra detection queries of the decoder, the
-      ``refiner`` (``PFTrackRefiner``) refines every decoded query, and the fusion head merges the
-      tracker's reported tracks with their ids;
+      tracks (predicted motion, ego compensation) as extra queries of the decoder, the ``refiner``
+      (``PFTrackRefiner``) refines every decoded query, the tracker records, births, ages and
+      reports (``LaGSRuntimeTracker.update``, the release's bookkeeping, slots in its order: detection
+      queries first), and the fusion head merges the reported slots with their ids;
     - clip training (``inputs['imgs']`` (B, T, N, 3, H, W), from ``LaGSClipDataPreprocessor``): frame
       0 is Hungarian-matched; matched queries become tracks that keep their GT for the rest of the
       clip (a track whose GT vanished is a negative); decoded queries are detached before the
@@ -279,11 +281,14 @@ class LaGS(Base3DDetector):
         img_feats = self.extract_img_feat(imgs)
         grid2img = _stack_meta(samples, 'grid2img', device)
         img_shape = tuple(int(v) for v in imgs.shape[-2:])
+        # The lifting's image -> grid matrix (float64 in the data, rounded to float32 once, as released);
+        # the camera vector of a camera-aware depth net reads the static calibrated camera -> grid.
+        camera = dict(cam2img=_stack_meta(samples, 'cam2img', device))
+        camera['img_aug_matrix'] = _stack_meta(samples, 'img_aug_mat', device)
+        if getattr(self.view_transformer, 'needs_camera_params', False):
+            camera['cam2grid'] = _stack_meta(samples, 'cam2grid', device)
         volume, depth = self.view_transformer(
-            img_feats[self.lss_level],
-            cam2img=_stack_meta(samples, 'cam2img', device),
-            img_aug_matrix=_stack_meta(samples, 'img_aug_mat', device),
-            lidar2cam=_stack_meta(samples, 'grid2cam', device),  # grid-frame points -> camera
+            img_feats[self.lss_level], img2grid=_stack_meta(samples, 'img2grid', device), **camera
         )
         pyramid = self.voxel_backbone(volume)
         enc = self.encoder(pyramid, img_feats, grid2img, img_shape)
@@ -437,12 +442,24 @@ class LaGS(Base3DDetector):
             sequence_start=bool(_meta(sample, 'sequence_start')),
         )
         out = self._forward_frame(imgs, samples, tracks)
-        frame = self._refine(LaGSTrackInstances.from_decoded(out.decoder, tracks, **self._buffer_sizes))
-        reported = tracker.update(frame)
+        decoded = LaGSTrackInstances.from_decoded(out.decoder, tracks, **self._buffer_sizes)
+        # The decoder puts the track queries first; the release's slots are the detection queries
+        # first, then the tracks (slot -> decoder row).
+        num, num_tracks = len(decoded), out.decoder['num_track_queries']
+        rows = torch.cat([torch.arange(num_tracks, num), torch.arange(num_tracks)]).to(decoded.device)
+        head = decoded[rows]
+        refined = self._refine(head)
+        reported = tracker.update(
+            LaGSTrackFrame(
+                slots=tracker.slots(head[: num - num_tracks], tracks),
+                head=head,
+                refined=None if refined is head else refined,
+            )
+        )
         probs, ids = self.panoptic_fusion_head.tracked_scores(
-            len(frame),
-            frame.num_classes,
-            reported.frame_index,
+            num,
+            decoded.num_classes,
+            rows[reported.frame_index],
             reported.instances.ids,
             reported.instances.cls_logits,
         )

@@ -77,7 +77,8 @@ class LaGSPanopticCriterion(BaseModule):
     """Hungarian matching + losses of instance and semantic queries over all decoder layers.
 
     Args:
-        thing_classes: dataset class of each instance-query logit (nuScenes: 1..10).
+        thing_classes: dataset class of each instance-query logit, in logit order (any order; the
+            paper nuScenes configs: the release's detection order (4, 10, 3, 9, 6, 2, 7, 5, 8, 1)).
         stuff_classes: the stuff classes (nuScenes: 0, 11..16).
         free_label: the free class (17); a mask target only where it is a semantic class.
         inst_cls_loss / inst_box_loss / inst_mask_loss / inst_dice_loss: mmdet loss configs of the

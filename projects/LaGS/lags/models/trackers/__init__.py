@@ -8,12 +8,12 @@ from .associators import (
     LaGSMinVISAssociator,
     LaGSPerFrameAssociator,
 )
-from .ego_motion import propagate_points, relative_pose, rotate_xy, transform_boxes, transform_points
+from .ego_motion import relative_pose, transform_points
 from .pf_track_refiner import PFTrackRefiner
 from .pf_track_refiner_loss import PFTrackRefinerLoss
 from .pf_track_st_reasoner import PFTrackSTReasoner, STReasonerOutput, time_stamp_encoding
 from .released_box_code import boxes_to_released_code, released_code_to_boxes
-from .runtime_tracker import LaGSRuntimeTracker, LaGSTrackerOutput
+from .runtime_tracker import LaGSRuntimeTracker, LaGSTrackBoxes, LaGSTrackerOutput, LaGSTrackFrame
 from .track_instances import LaGSTrackInstances
 
 __all__ = [
@@ -26,6 +26,8 @@ __all__ = [
     'LaGSMinVISAssociator',
     'LaGSPerFrameAssociator',
     'LaGSRuntimeTracker',
+    'LaGSTrackBoxes',
+    'LaGSTrackFrame',
     'LaGSTrackInstances',
     'LaGSTrackerOutput',
     'PFTrackRefiner',
@@ -35,9 +37,6 @@ __all__ = [
     'boxes_to_released_code',
     'released_code_to_boxes',
     'time_stamp_encoding',
-    'propagate_points',
     'relative_pose',
-    'rotate_xy',
-    'transform_boxes',
     'transform_points',
 ]

@@ -1,8 +1,9 @@
 """Ego-motion compensation of track positions between consecutive frames (stage 15).
 
-mmdet3d's box structures rotate boxes about the origin of one frame, but moving between two poses
-given as 4x4 sensor-to-global matrices, together with displacement vectors (velocities, predicted
-steps) that must only be rotated, is not among their operations; these few lines do it.
+mmdet3d's box structures rotate boxes about the origin of one frame, but moving points between two
+poses given as 4x4 sensor-to-global matrices is not among their operations; these few lines do it.
+The release (PF-Track's ``update_ego``) moves only points: reference points, history and future
+points, and box centres with them; headings, velocities and predicted motion steps are not rotated.
 
 All poses are ``frame2global`` matrices (4, 4) of the frame the points are expressed in: pass
 ``ego2global`` when queries live in the ego frame, ``ego2global @ lidar2ego`` for the LiDAR frame.
@@ -44,58 +45,3 @@ def transform_points(points: Tensor, pose: Tensor) -> Tensor:
     _check_pose('pose', pose)
     pose = pose.to(points.dtype)
     return points @ pose[:3, :3].T + pose[:3, 3]
-
-
-def rotate_xy(vectors: Tensor, pose: Tensor) -> Tensor:
-    """Rotates horizontal displacements (..., 2) (metres or m/s) by the rotation of ``pose``.
-
-    The vector is lifted to (dx, dy, 0), rotated, and its xy part kept, so a pose with roll or pitch
-    still maps it consistently with :func:`transform_points` of its end points (up to the z part).
-    """
-    if vectors.shape[-1] != 2:
-        raise ValueError(f'vectors must be (..., 2), got {tuple(vectors.shape)}')
-    _check_pose('pose', pose)
-    rot = pose[:2, :2].to(vectors.dtype)
-    return vectors @ rot.T
-
-
-def transform_boxes(boxes: Tensor, pose: Tensor) -> Tensor:
-    """Moves boxes (..., 9) [x, y, z, l, w, h, yaw, vx, vy] into another frame.
-
-    Centres are transformed, yaw gains the heading change of the pose (``atan2(R10, R00)``), and the
-    velocity is rotated; sizes are unchanged.
-    """
-    if boxes.shape[-1] != 9:
-        raise ValueError(f'boxes must be (..., 9) [x, y, z, l, w, h, yaw, vx, vy], got {tuple(boxes.shape)}')
-    _check_pose('pose', pose)
-    dyaw = torch.atan2(pose[1, 0], pose[0, 0]).to(boxes.dtype)
-    return torch.cat(
-        [
-            transform_points(boxes[..., :3], pose),
-            boxes[..., 3:6],
-            boxes[..., 6:7] + dyaw,
-            rotate_xy(boxes[..., 7:9], pose),
-        ],
-        dim=-1,
-    )
-
-
-def propagate_points(points: Tensor, motion_xy: Tensor, prev2global: Tensor, cur2global: Tensor) -> Tensor:
-    """Moves points by their own motion, then expresses them in the next frame.
-
-    Args:
-        points: (N, 3) positions in metres, previous frame.
-        motion_xy: (N, 2) displacement over the frame step in metres, previous frame (velocity * dt or
-            a predicted future step).
-        prev2global: (4, 4) pose of the previous frame; cur2global: (4, 4) pose of the current one.
-
-    Returns:
-        (N, 3) the moved positions in the current frame.
-    """
-    if motion_xy.shape != (*points.shape[:-1], 2):
-        raise ValueError(
-            f'motion_xy must be {(*points.shape[:-1], 2)} for points {tuple(points.shape)}, '
-            f'got {tuple(motion_xy.shape)}'
-        )
-    moved = torch.cat([points[..., :2] + motion_xy, points[..., 2:]], dim=-1)
-    return transform_points(moved, relative_pose(prev2global, cur2global))

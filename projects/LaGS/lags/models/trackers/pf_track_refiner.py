@@ -8,15 +8,14 @@ Written from the description of PF-Track (Pang et al., CVPR 2023) that LaGS adop
   refined query predicts a refined class and box (the memory-bank supervision).
 * **future reasoning**: the refined query again reads its memory and the other tracks and predicts
   its xy displacement for each of the next F frame steps. The tracker moves reference points by the
-  first step and coasts an unseen track along the remaining ones.
+  first step and coasts an unrecorded track along the remaining ones.
 
 Attention, FFN and MLP blocks are mmcv's / mmdet's; only their arrangement is specific.
 
 ``variant='released'`` swaps this compact design for the block of the authors' released stage-2
 checkpoints (:class:`.PFTrackSTReasoner`, PF-Track's reasoner as LaGS configures it): it needs the
 decoder's query positional embedding (``forward(instances, query_pos)``), replaces (rather than
-adds to) the decoder's logits and box, and predicts a metric xyz motion per future step, of which the
-track state keeps xy.
+adds to) the decoder's logits and box, and predicts a metric xyz motion per future step.
 """
 
 from __future__ import annotations
@@ -96,7 +95,7 @@ class PFTrackRefiner(BaseModule):
         num_reg_fcs: layers of the box and trajectory MLP heads.
         dropout: dropout of attentions and FFNs.
         enabled: False switches the refiner off (the paper's ablation): ``forward`` returns its input
-            unchanged and no future is predicted, so the tracker moves tracks by velocity * dt.
+            unchanged and no future is predicted, so tracks stay where they were last recorded.
         variant: ``'compact'`` (this design) or ``'released'`` (the released checkpoints' block,
             :class:`.PFTrackSTReasoner` under ``self.reasoner``; its layers follow ``num_heads``,
             ``ffn_dims``, ``num_history_layers`` / ``num_future_layers``, ``num_reg_fcs`` and
@@ -216,9 +215,10 @@ class PFTrackRefiner(BaseModule):
 
         Returns:
             the same queries with the history rolled (current frame in the last slot, holding the
-            refined embedding and box), refined ``query``, ``cls_logits``, ``scores``, ``boxes`` and
-            ``ref_points``, and ``future_motion`` (Q, F, 2) metres per step, all steps valid. With
-            ``enabled=False``: ``instances`` itself.
+            refined embedding and the decoded reference point, box, logits and score), refined
+            ``query``, ``cls_logits``, ``scores``, ``boxes`` and ``ref_points``, and ``future_motion``
+            (Q, F, 3) metres per step (``'compact'``: z = 0), all steps valid. With ``enabled=False``:
+            ``instances`` itself.
         """
         if not self.enabled:
             return instances
@@ -246,23 +246,23 @@ class PFTrackRefiner(BaseModule):
 
         # Future reasoning reads the memory as it will be kept: the refined embedding as the latest.
         memory = torch.cat([memory[:, :-1], x[:, None]], 1)
-        mem_boxes = torch.cat([mem_boxes[:, :-1], refined_boxes[:, None]], 1)
         f = x
         for layer in self.future_layers:
             f = layer(f, query_pos, memory, mem_pos, pad)
         future = self.traj_head(f).view(num, self.num_future, 2)
 
         lo, size = self._range(boxes)
-        return instances.replace(
+        # The history keeps the decoder's outputs of this frame, the refined embedding as the newest
+        # (as PF-Track's frame_shift + history reasoning); this design predicts no vertical motion.
+        rolled = instances.push_history(instances)
+        return rolled.replace(
             query=x,
             cls_logits=cls_logits,
             scores=cls_logits.sigmoid().amax(-1),
             boxes=refined_boxes,
             ref_points=(refined_boxes[:, :3] - lo) / size,
             hist_query=memory,
-            hist_boxes=mem_boxes,
-            hist_valid=mem_valid,
-            future_motion=future,
+            future_motion=torch.cat([future, torch.zeros_like(future[..., :1])], -1),
             future_valid=torch.ones_like(instances.future_valid),
         )
 
@@ -288,15 +288,16 @@ class PFTrackRefiner(BaseModule):
         ref_pc = (grid_lo + instances.ref_points * grid_size - pc[:3]) / (pc[3:] - pc[:3])
         out = self.reasoner(query, query_pos.to(query), ref_pc, memory, ~mem_valid)
         boxes = released_code_to_boxes(out.box_code)
-        return instances.replace(
+        # frame_shift put the head's outputs in the newest history slot; the reasoner's memory holds
+        # the refined embedding there.
+        rolled = instances.push_history(instances)
+        return rolled.replace(
             query=out.query,
             cls_logits=out.cls_logits,
             scores=out.scores,
             boxes=boxes,
             ref_points=(boxes[:, :3] - grid_lo) / grid_size,
             hist_query=out.memory,
-            hist_boxes=torch.cat([instances.hist_boxes[:, 1:], boxes[:, None]], 1),
-            hist_valid=mem_valid,
-            future_motion=out.motion[..., :2],
+            future_motion=out.motion,
             future_valid=torch.ones_like(instances.future_valid),
         )

@@ -139,8 +139,10 @@ class PFTrackRefinerLoss(nn.Module):
         """Losses of frame ``t``'s refined queries (``refined.gt_ids``: their GT ids), see
         :meth:`targets` and :meth:`loss_by_targets`."""
         labels, gt_boxes, gt_future, gt_valid = self.targets(refined, clip, t)
+        # The trajectory loss is on the horizontal motion (future_motion is xyz).
+        motion_xy = refined.future_motion[..., :2]
         return self.loss_by_targets(
-            refined.cls_logits, refined.boxes, refined.future_motion, labels, gt_boxes, gt_future, gt_valid
+            refined.cls_logits, refined.boxes, motion_xy, labels, gt_boxes, gt_future, gt_valid
         )
 
     def loss_by_targets(

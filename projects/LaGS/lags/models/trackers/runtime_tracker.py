@@ -1,14 +1,34 @@
 """Runtime tracker: track birth, survival, outputs and query propagation (stages 15 and 17).
 
 Tracking by attention needs no association step: the decoder receives the previous frame's track
-queries in front of its learned detection queries, so row i of the decoded set is track i. What is
-left is bookkeeping, done here on an explicit :class:`LaGSTrackInstances` state:
+queries beside its learned detection queries, so each slot of the decoded set keeps its identity.
+What is left is bookkeeping, done here on an explicit :class:`LaGSTrackInstances` state, as the
+released LaGS test path does it (``base.py`` ``validation_step``, ``frame_summarization``,
+``RunTimeTracker``, with PF-Track's ``frame_shift`` / ``update_reference_points`` / ``update_ego``):
 
-* ``propagate`` (start of a frame) moves the tracks of the previous frame into the current one: by
-  their predicted future step (refiner) or by velocity * dt, then ego-motion compensated;
-* ``update`` (end of a frame, after decoding and refinement) keeps a track while it had a score
-  above ``track_score_thr`` within the last ``max_missed_frames`` frames, starts tracks from new
-  detections above ``birth_score_thr``, and reports the tracks above ``output_score_thr``.
+* ``propagate`` (start of a frame) moves the tracks into the current frame: the reference point by
+  the first predicted motion step (not rotated by the ego motion), then the ego update of the
+  reference points and of the history / future points, box centres following those points (sizes,
+  heading and velocity are left as they are);
+* the caller builds the frame's slots, the fresh detection queries first, then the tracks in their
+  order (:meth:`LaGSRuntimeTracker.slots`), runs the head and the refiner on them;
+* ``update`` (end of a frame) does the rest:
+
+  1. ``frame_shift`` for every slot: the history buffers append the head's outputs (the newest
+     embedding is the refined one), and every slot's state is reset to its motion prediction:
+     reference point / box := the first future step, score := ``shifted_score``, logits := 0; the
+     motion and future buffers move up one step;
+  2. a slot is *recorded* where the refined score >= ``record_score_thr``: only then the refined query,
+     logits, score, box, reference point and motion replace the state and the future points are
+     rebuilt; a track below it keeps the features of its last recorded frame;
+  3. *active* (alive, or born for a new slot) where the state's score > ``track_score_thr`` /
+     ``birth_score_thr``; *reported* where > ``output_score_thr``;
+  4. every slot without an id takes the next one, in slot order, active or not;
+  5. ``update_active_tracks``: an active track's miss count is reset, an inactive track's grows; a
+     track is kept while its miss count < ``max_age_since_update``.
+
+Scores and every threshold comparison are float32 (as the release keeps them), whatever the dtype of
+the geometry: a float64 score of exactly float32(0.4) must not pass ``> 0.4``.
 
 A sequence starts when the data says so (``sequence_start`` of the frame's metadata, or ``reset()``),
 never from timestamps or hidden attributes. One tracker serves one sample of the batch.
@@ -16,7 +36,7 @@ never from timestamps or hidden attributes. One tracker serves one sample of the
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import torch
@@ -24,21 +44,76 @@ from mmdet3d.registry import MODELS
 from torch import Tensor
 
 from ...structures import GridSpec
-from .ego_motion import relative_pose, rotate_xy, transform_boxes, transform_points
+from .ego_motion import relative_pose, transform_points
 from .track_instances import UNBORN_ID, LaGSTrackInstances
+
+
+class LaGSTrackFrame(NamedTuple):
+    """One frame's slots as :meth:`LaGSRuntimeTracker.update` needs them (the same Q slots each).
+
+    Attributes:
+        slots: the state carried into the frame (:meth:`LaGSRuntimeTracker.slots`): fresh detection
+            queries (ids -1) first, then the propagated tracks in their order.
+        head: the head's (decoder's) outputs for those slots: ``query``, ``ref_points``, ``boxes``,
+            ``cls_logits`` and ``scores`` (max sigmoid); its other fields are ignored.
+        refined: the refiner's outputs (``query``, ``ref_points``, ``boxes``, ``cls_logits``,
+            ``scores``, ``future_motion``); None: no refiner, the head's outputs decide and no motion
+            is predicted.
+    """
+
+    slots: LaGSTrackInstances
+    head: LaGSTrackInstances
+    refined: LaGSTrackInstances | None = None
+
+
+class LaGSTrackBoxes(NamedTuple):
+    """The frame's box output (the release's ``TrackNMSFreeCoder.decode``), best score first.
+
+    Attributes:
+        slots: (k,) int64 slot of each box; ids (k,) int64 track ids; scores (k,) float32 track scores;
+        labels: (k,) int64 thing-logit index (argmax of the logits, the decoder's class order);
+        boxes: (k, 9) [x, y, z, l, w, h, yaw, vx, vy] metres / radians / m/s;
+        motion: (k, F, 3) predicted per-step displacements, metres.
+    """
+
+    slots: Tensor
+    ids: Tensor
+    scores: Tensor
+    labels: Tensor
+    boxes: Tensor
+    motion: Tensor
 
 
 class LaGSTrackerOutput(NamedTuple):
     """What :meth:`LaGSRuntimeTracker.update` reports for one frame.
 
     Attributes:
-        instances: the reported tracks (score > ``output_score_thr``), ids >= ``first_id``.
-        frame_index: (K,) int64 rows of the ``frame`` passed to ``update`` they come from (to pick
-            their masks from the decoder output).
+        instances: the reported slots (score > ``output_score_thr``) in slot order, with their ids
+            (ids >= ``first_id``); what the panoptic merge paints.
+        frame_index: (K,) int64 slots of ``instances`` (rows of the frame passed to ``update``).
+        state: all Q slots after the frame's bookkeeping (ids assigned, ``misses`` updated), before
+            the dead ones are dropped.
+        scores_after_shift: (Q,) the scores ``frame_shift`` left (``shifted_score``).
+        recorded / active / output_mask / track_query_mask / kept: (Q,) bool decisions (see the module
+            docstring); ``track_query_mask`` marks the tracks of the frame (old ones and the born).
+        boxes: the box output (:class:`LaGSTrackBoxes`).
     """
 
     instances: LaGSTrackInstances
     frame_index: Tensor
+    state: LaGSTrackInstances | None = None
+    scores_after_shift: Tensor | None = None
+    recorded: Tensor | None = None
+    active: Tensor | None = None
+    output_mask: Tensor | None = None
+    track_query_mask: Tensor | None = None
+    kept: Tensor | None = None
+    boxes: LaGSTrackBoxes | None = None
+
+
+def _rows(mask: Tensor, like: Tensor) -> Tensor:
+    """(Q,) mask viewed to broadcast over ``like`` (Q, ...)."""
+    return mask.view(-1, *([1] * (like.dim() - 1)))
 
 
 @MODELS.register_module()
@@ -48,18 +123,25 @@ class LaGSRuntimeTracker:
     Args:
         grid: the voxel grid (``GridSpec`` or its config dict); reference points are normalised over
             its range.
-        birth_score_thr: a new detection starts a track when its score exceeds this (paper: 0.4).
-        track_score_thr: a track counts as seen in a frame when its score exceeds this (paper: 0.4).
-        max_missed_frames: a track survives up to this many consecutive unseen frames (paper: 7).
-        output_score_thr: tracks reported in a frame need a score above this (paper: 0.2).
+        birth_score_thr: a new slot starts a track when its score exceeds this (release: 0.4, the
+            ``score_threshold`` that also keeps tracks alive).
+        track_score_thr: a track is active in a frame when its score exceeds this (release: 0.4).
+        record_score_thr: a slot's refined outputs replace its state where its refined score is at
+            least this (release: 0.4).
+        output_score_thr: slots reported in a frame need a score above this (release: 0.2).
+        max_age_since_update: a track is kept while its consecutive inactive frames are fewer than
+            this (release: 7).
+        shifted_score: the score ``frame_shift`` gives every slot before the refined outputs are
+            recorded (release: 0.01, the never-written future score + 0.01).
+        first_id: the first track id of a sequence; ids restart per sequence. The release counts from
+            0; ours from 1 (``pano_inst`` 0 = no instance), i.e. our id = the release's id + 1.
+        max_reported_boxes: the box output keeps the best this many reported slots (release: 150).
+        post_center_range: [x0, y0, z0, x1, y1, z1] metres: reported boxes need their centre inside
+            (release: [-61.2, -61.2, -10, 61.2, 61.2, 10]).
+        use_future_motion: move a track's reference point by its first predicted motion step before
+            the head (release: True).
         per_frame: the Per-Frame baseline: nothing is propagated and every frame's detections get
             fresh ids (never reused within a sequence).
-        fill_missed_with_prediction: an unseen track keeps the position it was propagated to (the
-            predicted trajectory) and its remaining predicted steps, instead of the low-confidence
-            decoded box (PF-Track's occlusion handling).
-        use_future_motion: move tracks by the refiner's predicted step where one exists; otherwise
-            (or when False) by velocity * dt.
-        first_id: the first id of a sequence (0 is "no instance" in panoptic outputs).
     """
 
     def __init__(
@@ -67,34 +149,52 @@ class LaGSRuntimeTracker:
         grid: GridSpec | Mapping,
         birth_score_thr: float = 0.4,
         track_score_thr: float = 0.4,
-        max_missed_frames: int = 7,
+        record_score_thr: float = 0.4,
         output_score_thr: float = 0.2,
-        per_frame: bool = False,
-        fill_missed_with_prediction: bool = True,
-        use_future_motion: bool = True,
+        max_age_since_update: int = 7,
+        shifted_score: float = 0.01,
         first_id: int = 1,
+        max_reported_boxes: int = 150,
+        post_center_range: Sequence[float] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0),
+        use_future_motion: bool = True,
+        per_frame: bool = False,
     ) -> None:
         for name, thr in (
             ('birth_score_thr', birth_score_thr),
             ('track_score_thr', track_score_thr),
+            ('record_score_thr', record_score_thr),
             ('output_score_thr', output_score_thr),
+            ('shifted_score', shifted_score),
         ):
             if not 0.0 <= thr <= 1.0:
                 raise ValueError(f'LaGSRuntimeTracker: {name} must be in [0, 1], got {thr}')
-        if max_missed_frames < 0:
-            raise ValueError(f'LaGSRuntimeTracker: max_missed_frames must be >= 0, got {max_missed_frames}')
-        if first_id < 1:
+        if max_age_since_update < 1:
             raise ValueError(
-                f'LaGSRuntimeTracker: first_id must be >= 1 (0 means no instance), got {first_id}'
+                f'LaGSRuntimeTracker: max_age_since_update must be >= 1, got {max_age_since_update}'
+            )
+        if first_id < 0:
+            raise ValueError(f'LaGSRuntimeTracker: first_id must be >= 0, got {first_id}')
+        if max_reported_boxes < 1:
+            raise ValueError(f'LaGSRuntimeTracker: max_reported_boxes must be >= 1, got {max_reported_boxes}')
+        post_center_range = tuple(float(v) for v in post_center_range)
+        if len(post_center_range) != 6 or any(
+            lo > hi for lo, hi in zip(post_center_range[:3], post_center_range[3:])
+        ):
+            raise ValueError(
+                'LaGSRuntimeTracker: post_center_range must be [x0, y0, z0, x1, y1, z1] with x0 <= x1 ..., '
+                f'got {list(post_center_range)}'
             )
         self.birth_score_thr = float(birth_score_thr)
         self.track_score_thr = float(track_score_thr)
-        self.max_missed_frames = int(max_missed_frames)
+        self.record_score_thr = float(record_score_thr)
         self.output_score_thr = float(output_score_thr)
-        self.per_frame = bool(per_frame)
-        self.fill_missed_with_prediction = bool(fill_missed_with_prediction)
-        self.use_future_motion = bool(use_future_motion)
+        self.max_age_since_update = int(max_age_since_update)
+        self.shifted_score = float(shifted_score)
         self.first_id = int(first_id)
+        self.max_reported_boxes = int(max_reported_boxes)
+        self.post_center_range = post_center_range
+        self.use_future_motion = bool(use_future_motion)
+        self.per_frame = bool(per_frame)
         self.grid = GridSpec.coerce(grid)
         self.reset()
 
@@ -119,12 +219,12 @@ class LaGSRuntimeTracker:
 
         Args:
             frame2global: (4, 4) pose of this frame's query frame (``ego2global @ lidar2ego``).
-            timestamp: this frame's time in seconds (for velocity * dt).
+            timestamp: this frame's time in seconds (frames of a sequence must come in order).
             sequence_start: the data's flag that this frame opens a new sequence (resets first).
 
         Returns:
-            the track queries for the decoder (positions, boxes, history and remaining future steps in
-            this frame; ``misses`` / ``age`` as of the previous frame), or None when there are none.
+            the track queries for the head (query of the last recorded frame, reference points,
+            boxes, history and future in this frame), or None when there are none.
         """
         if sequence_start:
             self.reset()
@@ -153,110 +253,204 @@ class LaGSRuntimeTracker:
         return self.tracks
 
     def move(
-        self, tracks: LaGSTrackInstances, prev2global: Tensor, cur2global: Tensor, dt: float
+        self, tracks: LaGSTrackInstances, prev2global: Tensor, cur2global: Tensor, dt: float | None = None
     ) -> LaGSTrackInstances:
-        """Motion (predicted step or velocity * dt) in the previous frame, then ego compensation."""
-        pose = relative_pose(prev2global, cur2global)
-        boxes = tracks.boxes
-        motion = boxes[:, 7:9] * dt
+        """The first predicted motion step on the reference point, then the ego update.
+
+        PF-Track's ``update_reference_points`` then ``update_ego``: the step is added in the previous
+        frame (it is not rotated); reference points, history and future points are moved as points
+        into the current frame and each box centre is set to its point. Sizes, heading and velocity
+        stay as they are, as in the release. ``dt`` (seconds) is not used.
+        """
+        lo, size = self._range(tracks.ref_points)
+        ref = tracks.ref_points
         if self.use_future_motion:
-            has_step = tracks.future_valid[:, 0:1]
-            motion = torch.where(has_step, tracks.future_motion[:, 0], motion)
-        lo, size = self._range(boxes)
-        ref_m = lo + tracks.ref_points * size
-        shift = torch.cat([motion, motion.new_zeros(len(tracks), 1)], -1)
-        moved_boxes = torch.cat([boxes[:, :3] + shift, boxes[:, 3:]], -1)
-        ref_next = (transform_points(ref_m + shift, pose) - lo) / size
-        # The consumed step leaves the buffer; later steps move up one slot.
-        future = rotate_xy(tracks.future_motion, pose)
-        future = torch.cat([future[:, 1:], torch.zeros_like(future[:, :1])], 1)
-        future_valid = torch.cat(
-            [tracks.future_valid[:, 1:], torch.zeros_like(tracks.future_valid[:, :1])], 1
-        )
+            step = tracks.future_motion[:, 0, :2].to(ref) / size[:2]
+            ref = torch.cat([ref[:, :2] + step, ref[:, 2:]], -1)
+        pose = relative_pose(prev2global, cur2global)
+
+        def to_current(points01: Tensor) -> Tensor:
+            return (transform_points(lo + points01 * size, pose) - lo) / size
+
+        def centred(boxes: Tensor, points01: Tensor) -> Tensor:
+            return torch.cat([lo + points01 * size, boxes[..., 3:]], -1)
+
+        ref = to_current(ref)
+        hist = to_current(tracks.hist_ref_points)
+        future = to_current(tracks.future_ref_points)
         return tracks.replace(
-            ref_points=ref_next,
-            boxes=transform_boxes(moved_boxes, pose),
-            hist_boxes=transform_boxes(tracks.hist_boxes, pose),
-            future_motion=future,
-            future_valid=future_valid,
+            ref_points=ref,
+            boxes=centred(tracks.boxes, ref),
+            hist_ref_points=hist,
+            hist_boxes=centred(tracks.hist_boxes, hist),
+            future_ref_points=future,
+            future_boxes=centred(tracks.future_boxes, future),
         )
+
+    def slots(self, detections: LaGSTrackInstances, tracks: LaGSTrackInstances | None) -> LaGSTrackInstances:
+        """The frame's slots as the release orders them: the fresh detection queries, then the tracks."""
+        return detections if tracks is None else LaGSTrackInstances.cat([detections, tracks])
 
     # ------------------------------------------------------------------ end of a frame
-    def update(self, frame: LaGSTrackInstances) -> LaGSTrackerOutput:
-        """Birth, survival and outputs of the frame begun by the last :meth:`propagate`.
+    def frame_shift(self, slots: LaGSTrackInstances, head: LaGSTrackInstances) -> LaGSTrackInstances:
+        """PF-Track's ``frame_shift``: the head's outputs enter the history, every slot is reset to its
+        motion prediction (reference point and box of the first future step, ``shifted_score``, zero
+        logits) and the motion / future buffers move up one step (the last one empty)."""
+        state = slots.push_history(head)
+
+        def shift(buf: Tensor) -> Tensor:
+            return torch.cat([buf[:, 1:], torch.zeros_like(buf[:, :1])], 1)
+
+        return state.replace(
+            ref_points=state.future_ref_points[:, 0],
+            boxes=state.future_boxes[:, 0],
+            scores=torch.full_like(state.scores, self.shifted_score),
+            cls_logits=torch.zeros_like(state.cls_logits),
+            future_motion=shift(state.future_motion),
+            future_ref_points=shift(state.future_ref_points),
+            future_boxes=shift(state.future_boxes),
+            future_valid=shift(state.future_valid),
+        )
+
+    def record(
+        self, state: LaGSTrackInstances, cache: LaGSTrackInstances, recorded: Tensor
+    ) -> LaGSTrackInstances:
+        """``frame_summarization``: the recorded slots take the refined outputs and rebuild their future
+        points (the current point / box plus the cumulative xy motion)."""
+        lo, size = self._range(state.ref_points)
+        motion = cache.future_motion.to(state.future_motion)
+        travel = torch.cumsum(motion[..., :2], 1)  # (Q, F, 2) metres from the current position
+        ref = cache.ref_points.to(state.ref_points)
+        boxes = cache.boxes.to(state.boxes)
+        fut_ref = ref[:, None].repeat(1, state.num_future, 1)
+        fut_ref = torch.cat([fut_ref[..., :2] + travel / size[:2], fut_ref[..., 2:]], -1)
+        fut_boxes = boxes[:, None].repeat(1, state.num_future, 1)
+        fut_boxes = torch.cat([fut_boxes[..., :2] + travel, fut_boxes[..., 2:]], -1)
+        new = dict(
+            query=cache.query,
+            cls_logits=cache.cls_logits,
+            scores=cache.scores,
+            future_motion=motion,
+            boxes=boxes,
+            ref_points=ref,
+            future_ref_points=fut_ref,
+            future_boxes=fut_boxes,
+            future_valid=cache.future_valid,
+        )
+        out = {}
+        for name, value in new.items():
+            old = getattr(state, name)
+            out[name] = torch.where(_rows(recorded, old), value.to(old), old)
+        # The refined embedding replaces the head's in the newest history slot (PF-Track's history
+        # reasoning), recorded or not.
+        hist_query = state.hist_query.clone()
+        hist_query[:, -1] = cache.query.to(hist_query)
+        return state.replace(hist_query=hist_query, **out)
+
+    def update(self, frame: LaGSTrackFrame) -> LaGSTrackerOutput:
+        """Bookkeeping of the frame begun by the last :meth:`propagate` (see the module docstring).
 
         Args:
-            frame: the decoded (and refined) queries of this frame: first the propagated tracks in the
-                order ``propagate`` returned them (same ids), then the new detections (ids -1).
+            frame: the frame's slots, the head's and the refiner's outputs (:class:`LaGSTrackFrame`).
 
         Returns:
-            the reported tracks and their rows in ``frame``.
+            the reported slots, the decisions, the box output.
         """
         if not self.awaiting_update:
             raise RuntimeError('LaGSRuntimeTracker.update called without propagate() for this frame')
+        if not isinstance(frame, LaGSTrackFrame):
+            raise TypeError(
+                'LaGSRuntimeTracker.update needs a LaGSTrackFrame(slots, head, refined), got '
+                f'{type(frame).__name__}'
+            )
+        slots, head, refined = frame
         prev = self.tracks
         num_tracks = 0 if prev is None else len(prev)
-        if len(frame) < num_tracks:
+        num = len(slots)
+        for name, part in (('head', head), ('refined', refined)):
+            if part is not None and len(part) != num:
+                raise ValueError(f'LaGSRuntimeTracker.update: {name} has {len(part)} slots, slots has {num}')
+        if num < num_tracks:
             raise ValueError(
-                f'LaGSRuntimeTracker.update: frame has {len(frame)} queries, fewer than the {num_tracks} '
-                'propagated tracks it must start with'
+                f'LaGSRuntimeTracker.update: the frame has {num} slots, fewer than the {num_tracks} '
+                'propagated tracks it must end with'
             )
-        dev = frame.device
-        is_track = torch.arange(len(frame), device=dev) < num_tracks
-        if prev is not None and not torch.equal(frame.ids[:num_tracks], prev.ids.to(dev)):
+        num_dets = num - num_tracks
+        if prev is not None and not torch.equal(slots.ids[num_dets:], prev.ids.to(slots.device)):
             raise ValueError(
-                'LaGSRuntimeTracker.update: the first rows of frame must be the propagated tracks in '
-                f'order, ids {prev.ids.tolist()}, got {frame.ids[:num_tracks].tolist()}'
+                'LaGSRuntimeTracker.update: the last slots must be the propagated tracks in order, ids '
+                f'{prev.ids.tolist()}, got {slots.ids[num_dets:].tolist()}'
             )
-        if (frame.ids[num_tracks:] != UNBORN_ID).any():
+        if (slots.ids[:num_dets] != UNBORN_ID).any():
             raise ValueError(
-                f'LaGSRuntimeTracker.update: new detections must have id {UNBORN_ID}, got '
-                f'{frame.ids[num_tracks:].tolist()}'
+                f'LaGSRuntimeTracker.update: the fresh detection queries (first slots) must have id '
+                f'{UNBORN_ID}, got {slots.ids[:num_dets].tolist()}'
             )
+        cache = refined
+        if cache is None:
+            # No refiner: the head decides and predicts no motion.
+            cache = head.replace(
+                future_motion=torch.zeros_like(head.future_motion),
+                future_valid=torch.zeros_like(head.future_valid),
+            )
+        dev = slots.device
+        state = self.frame_shift(slots, head)
+        scores_after_shift = state.scores.float()
+        # float32 comparisons, as the release (a float32 0.4 is recorded and reported, not active).
+        recorded = cache.scores.float() >= self.record_score_thr
+        state = self.record(state, cache, recorded)
+        scores = state.scores.float()
+        is_track = torch.arange(num, device=dev) >= num_dets
+        active = torch.where(is_track, scores > self.track_score_thr, scores > self.birth_score_thr)
+        output_mask = scores > self.output_score_thr
 
-        seen = frame.scores > self.track_score_thr
-        misses = torch.zeros_like(frame.misses)
-        age = torch.zeros_like(frame.age)
-        if prev is not None:
-            misses[:num_tracks] = torch.where(seen[:num_tracks], 0, prev.misses.to(dev) + 1)
-            age[:num_tracks] = prev.age.to(dev)
-            if self.fill_missed_with_prediction:
-                frame = self._fill_missed(frame, prev, ~seen[:num_tracks])
-        alive = is_track & (misses <= self.max_missed_frames)
-        born = ~is_track & (frame.scores > self.birth_score_thr)
-        ids = frame.ids.clone()
-        num_born = int(born.sum())
-        ids[born] = torch.arange(self.next_id, self.next_id + num_born, dtype=ids.dtype, device=dev)
-        self.next_id += num_born
+        ids = state.ids.clone()
+        new = ids < 0
+        num_new = int(new.sum())
+        ids[new] = torch.arange(self.next_id, self.next_id + num_new, dtype=ids.dtype, device=dev)
+        self.next_id += num_new
+        track_query_mask = is_track | (new & active)
 
-        keep = (alive | born).nonzero().squeeze(1)
-        state = frame.replace(ids=ids, misses=misses, age=age + 1)[keep]
-        out_rows = (state.scores > self.output_score_thr).nonzero().squeeze(1)
-        self.tracks = None if self.per_frame or len(state) == 0 else state
+        misses = torch.where(active, torch.zeros_like(state.misses), state.misses)
+        aging = track_query_mask & ~active
+        misses = torch.where(aging, misses + 1, misses)
+        kept = active | (aging & (misses < self.max_age_since_update))
+        state = state.replace(ids=ids, misses=misses, age=state.age + 1)
+
+        boxes = self.decode_boxes(state, output_mask)
+        keep = kept.nonzero().squeeze(1)
+        self.tracks = None if self.per_frame or len(keep) == 0 else state[keep]
         self.awaiting_update = False
-        return LaGSTrackerOutput(state[out_rows], keep[out_rows])
-
-    @staticmethod
-    def _fill_missed(
-        frame: LaGSTrackInstances, prev: LaGSTrackInstances, missed: Tensor
-    ) -> LaGSTrackInstances:
-        """Unseen tracks keep their propagated (predicted) box and remaining predicted steps."""
-        num = len(prev)
-        m = missed.to(frame.device)
-
-        def pick(new: Tensor, old: Tensor) -> Tensor:
-            mask = m.view(-1, *([1] * (new.dim() - 1)))
-            return torch.cat([torch.where(mask, old.to(new), new[:num]), new[num:]], 0)
-
-        boxes = pick(frame.boxes, prev.boxes)
-        hist_boxes = frame.hist_boxes.clone()
-        # The memory's latest slot holds the position an unseen track is believed to be at.
-        rows = m.nonzero().squeeze(1)
-        hist_boxes[rows, -1] = boxes[rows]
-        return frame.replace(
+        out_rows = output_mask.nonzero().squeeze(1)
+        return LaGSTrackerOutput(
+            instances=state[out_rows],
+            frame_index=out_rows,
+            state=state,
+            scores_after_shift=scores_after_shift,
+            recorded=recorded,
+            active=active,
+            output_mask=output_mask,
+            track_query_mask=track_query_mask,
+            kept=kept,
             boxes=boxes,
-            ref_points=pick(frame.ref_points, prev.ref_points),
-            hist_boxes=hist_boxes,
-            future_motion=pick(frame.future_motion, prev.future_motion),
-            future_valid=pick(frame.future_valid, prev.future_valid),
+        )
+
+    def decode_boxes(self, state: LaGSTrackInstances, output_mask: Tensor) -> LaGSTrackBoxes:
+        """The release's ``TrackNMSFreeCoder.decode``: the reported slots ranked by track score, the best
+        ``max_reported_boxes``, label = argmax of the logits, centres inside ``post_center_range``."""
+        scores = state.scores.float()
+        ranked = torch.where(output_mask, scores, torch.full_like(scores, float('-inf')))
+        _, order = ranked.topk(min(self.max_reported_boxes, len(state)))
+        boxes = state.boxes[order]
+        rng = torch.tensor(self.post_center_range, dtype=boxes.dtype, device=boxes.device)
+        inside = (boxes[:, :3] >= rng[:3]).all(1) & (boxes[:, :3] <= rng[3:]).all(1)
+        order = order[inside & torch.isfinite(ranked[order])]
+        labels = state.cls_logits[order].sigmoid().argmax(-1) if state.num_classes else state.ids[order] * 0
+        return LaGSTrackBoxes(
+            slots=order,
+            ids=state.ids[order],
+            scores=scores[order],
+            labels=labels,
+            boxes=state.boxes[order],
+            motion=state.future_motion[order],
         )

@@ -33,9 +33,14 @@ _SHAPES: dict[str, tuple[str, ...]] = {
     'misses': ('Q',),
     'gt_ids': ('Q',),
     'hist_query': ('Q', 'H', 'C'),
+    'hist_ref_points': ('Q', 'H', '3'),
     'hist_boxes': ('Q', 'H', '9'),
+    'hist_cls_logits': ('Q', 'H', 'K'),
+    'hist_scores': ('Q', 'H'),
     'hist_valid': ('Q', 'H'),
-    'future_motion': ('Q', 'F', '2'),
+    'future_motion': ('Q', 'F', '3'),
+    'future_ref_points': ('Q', 'F', '3'),
+    'future_boxes': ('Q', 'F', '9'),
     'future_valid': ('Q', 'F'),
 }
 _INT_FIELDS = ('ids', 'age', 'misses', 'gt_ids')
@@ -54,14 +59,22 @@ class LaGSTrackInstances:
         scores: (Q,) max class probability.
         ids: (Q,) int64 track ids; ``-1`` = not (yet) born.
         age: (Q,) int64 frames since the query started a track (0 for a fresh detection).
-        misses: (Q,) int64 consecutive frames without a score above the tracker's threshold.
+        misses: (Q,) int64 consecutive frames without a score above the tracker's threshold (the
+            release's ``disappear_time``).
         gt_ids: (Q,) int64 ground-truth instance id kept by the query during clip training; ``NO_GT``
             (0) = none.
         hist_query: (Q, H, C) past embeddings, oldest first; the last slot is the latest frame.
-        hist_boxes: (Q, H, 9) the boxes of those frames, expressed in the current ego frame.
-        hist_valid: (Q, H) bool, which history slots hold a real past frame.
-        future_motion: (Q, F, 2) predicted xy displacement (metres, current ego frame) of each of the
-            next F frame steps; step 0 moves the track from this frame to the next.
+        hist_ref_points: (Q, H, 3) the decoder's reference points of those frames, normalised over the
+            grid, moved into the current frame by the ego update.
+        hist_boxes: (Q, H, 9) the boxes of those frames; their centres follow ``hist_ref_points``.
+        hist_cls_logits: (Q, H, K) and hist_scores (Q, H): the decoder's class logits / scores of
+            those frames.
+        hist_valid: (Q, H) bool, which history slots hold a real past frame. Invalid slots hold
+            don't-care values (never read).
+        future_motion: (Q, F, 3) predicted xyz displacement (metres, in the frame that predicted it)
+            of each of the next F frame steps; step 0 moves the track from this frame to the next.
+        future_ref_points: (Q, F, 3) the predicted reference points of the next F frames (grid
+            normalised, current frame); future_boxes (Q, F, 9) the boxes there.
         future_valid: (Q, F) bool, which predicted steps exist.
     """
 
@@ -75,13 +88,18 @@ class LaGSTrackInstances:
     misses: Tensor
     gt_ids: Tensor
     hist_query: Tensor
+    hist_ref_points: Tensor
     hist_boxes: Tensor
+    hist_cls_logits: Tensor
+    hist_scores: Tensor
     hist_valid: Tensor
     future_motion: Tensor
+    future_ref_points: Tensor
+    future_boxes: Tensor
     future_valid: Tensor
 
     def __post_init__(self) -> None:
-        sizes: dict[str, int] = {'3': 3, '9': BOX_DIMS, '2': 2}
+        sizes: dict[str, int] = {'3': 3, '9': BOX_DIMS}
         for name, symbols in _SHAPES.items():
             value = getattr(self, name)
             if not isinstance(value, Tensor):
@@ -128,6 +146,7 @@ class LaGSTrackInstances:
         num, chans = query.shape
         dev = query.device
         idx = dict(dtype=torch.int64, device=dev)
+        num_classes = cls_logits.shape[-1]
         return cls(
             query=query,
             ref_points=ref_points,
@@ -139,9 +158,14 @@ class LaGSTrackInstances:
             misses=torch.zeros(num, **idx),
             gt_ids=torch.full((num,), NO_GT, **idx),
             hist_query=query.new_zeros(num, num_history, chans),
+            hist_ref_points=ref_points.new_zeros(num, num_history, 3),
             hist_boxes=boxes.new_zeros(num, num_history, BOX_DIMS),
+            hist_cls_logits=cls_logits.new_zeros(num, num_history, num_classes),
+            hist_scores=cls_logits.new_zeros(num, num_history),
             hist_valid=torch.zeros(num, num_history, dtype=torch.bool, device=dev),
-            future_motion=boxes.new_zeros(num, num_future, 2),
+            future_motion=boxes.new_zeros(num, num_future, 3),
+            future_ref_points=ref_points.new_zeros(num, num_future, 3),
+            future_boxes=boxes.new_zeros(num, num_future, BOX_DIMS),
             future_valid=torch.zeros(num, num_future, dtype=torch.bool, device=dev),
         )
 
@@ -160,7 +184,8 @@ class LaGSTrackInstances:
                 ``inst_ref_points`` (1, Q, 3), ``num_track_queries`` Q_t and the last layer's
                 ``inst_boxes`` (1, Q, 10) codes and ``inst_cls_logits`` (1, Q, K).
             tracks: the Q_t tracks that were propagated into the decoder (None: none); they keep
-                their ids, ages and buffers and take the decoded query, box and logits.
+                their ids, ages and buffers and take the decoded query, box and logits (the head's
+                outputs of this frame; the runtime tracker decides what the tracks carry on).
             num_history / num_future: buffer sizes of the fresh detections (PF-Track: 3 / 8).
         """
         num_tracks = decoded['num_track_queries']
@@ -295,3 +320,25 @@ class LaGSTrackInstances:
     def clone(self) -> LaGSTrackInstances:
         """A copy with its own storage."""
         return LaGSTrackInstances(**{k: v.clone() for k, v in self.fields().items()})
+
+    def push_history(self, current: LaGSTrackInstances) -> LaGSTrackInstances:
+        """The history buffers rolled by one frame, ``current``'s query, reference point, box, logits and
+        score in the newest slot (marked valid), the oldest dropped (PF-Track's ``frame_shift``).
+
+        Args:
+            current: the same Q queries as decoded this frame (the head's outputs).
+        """
+        if len(current) != len(self):
+            raise ValueError(f'push_history: {len(current)} current queries for {len(self)} tracks')
+
+        def roll(buf: Tensor, new: Tensor) -> Tensor:
+            return torch.cat([buf[:, 1:], new[:, None].to(buf)], 1)
+
+        return self.replace(
+            hist_query=roll(self.hist_query, current.query),
+            hist_ref_points=roll(self.hist_ref_points, current.ref_points),
+            hist_boxes=roll(self.hist_boxes, current.boxes),
+            hist_cls_logits=roll(self.hist_cls_logits, current.cls_logits),
+            hist_scores=roll(self.hist_scores, current.scores),
+            hist_valid=roll(self.hist_valid, torch.ones_like(self.hist_valid[:, 0])),
+        )

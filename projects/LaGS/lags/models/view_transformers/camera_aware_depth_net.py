@@ -4,6 +4,8 @@ The 17-value camera vector every camera's features are conditioned on is built b
 :func:`depth_camera_params`: ``[fx, fy, cx, cy, skew]`` of the *augmented* image intrinsics (after
 resize / crop) followed by the camera -> grid-frame extrinsic ``[:3, :4]`` read row by row
 (``r00 r01 r02 t0 r10 ... t2``). No normalisation is applied besides the head's own BatchNorm1d.
+The extrinsic is the **static calibrated** camera -> ego (the infos' ``cam2ego``; the data's
+``cam2grid``), as released, not the camera -> ego at the LiDAR timestamp that the lifting uses.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor, nn
 
-from .lss_geometry import as_matrix4
+from .lss_geometry import as_matrix4, augmented_intrinsics
 
 #: Length of the camera vector: 5 intrinsic values + the 3x4 extrinsic.
 NUM_CAMERA_PARAMS = 17
@@ -31,17 +33,18 @@ def depth_camera_params(cam2img: Tensor, cam2frame: Tensor, img_aug_matrix: Tens
 
     Args:
         cam2img: ``(B, N, 3, 3)`` / ``(B, N, 4, 4)`` intrinsics of the original images (pixels).
-        cam2frame: ``(B, N, 4, 4)`` camera -> grid-frame transform (metres; camera -> ego in the
-            released models).
-        img_aug_matrix: ``(B, N, 4, 4)`` / ``(B, N, 3, 3)`` original -> augmented pixels (the
-            convention of ``lss_geometry.py``), or ``None`` for unaugmented images.
+        cam2frame: ``(B, N, 4, 4)`` camera -> grid-frame transform (metres; the static calibrated
+            camera -> ego in the released models).
+        img_aug_matrix: ``(B, N, 4, 4)`` / ``(B, N, 3, 3)`` original -> augmented pixels in the
+            depth-scaled form of ``lss_geometry.py`` (the pipeline's ``img_aug_mat``), or ``None``
+            for unaugmented images.
 
     Returns:
-        ``[fx, fy, cx, cy, skew]`` of the augmented intrinsic (``cam2img`` followed by the pixel
-        affine of ``img_aug_matrix``) followed by ``cam2frame[:3, :4]`` flattened row-major.
+        ``[fx, fy, cx, cy, skew]`` of the augmented intrinsic ``K' = img_aug_matrix @ cam2img``
+        followed by ``cam2frame[:3, :4]`` flattened row-major.
 
     Raises:
-        ValueError: a matrix of the wrong shape (names it).
+        ValueError: a matrix of the wrong shape, or not a depth-scaled pixel affine (names it).
     """
     cam2frame = torch.as_tensor(cam2frame)
     if cam2frame.dim() != 4:
@@ -49,15 +52,7 @@ def depth_camera_params(cam2img: Tensor, cam2frame: Tensor, img_aug_matrix: Tens
     batch_shape = tuple(cam2frame.shape[:2])
     device = cam2frame.device
     extrinsic = as_matrix4('cam2frame', cam2frame, batch_shape)
-    intrinsic = as_matrix4('cam2img', torch.as_tensor(cam2img).to(device), batch_shape)
-    if img_aug_matrix is not None:
-        aug = as_matrix4('img_aug_matrix', torch.as_tensor(img_aug_matrix).to(device), batch_shape, True)
-        # The augmentation moves pixels (u, v) -> A (u, v) + t, i.e. (u d, v d, d) -> A (u d, v d) + t d:
-        # on the intrinsic's homogeneous image coordinates the translation scales the depth row.
-        pixel_affine = torch.eye(3, dtype=torch.float64, device=device).expand(*batch_shape, 3, 3).clone()
-        pixel_affine[..., :2, :2] = aug[..., :2, :2]
-        pixel_affine[..., :2, 2] = aug[..., :2, 3]
-        intrinsic = pixel_affine @ intrinsic[..., :3, :3]
+    intrinsic = augmented_intrinsics(torch.as_tensor(cam2img).to(device), img_aug_matrix, batch_shape)
     rows, cols = zip(*_INTRINSIC_ENTRIES)
     intrinsic_values = intrinsic[..., list(rows), list(cols)]
     return torch.cat([intrinsic_values, extrinsic[..., :3, :4].flatten(-2)], dim=-1)

@@ -2,10 +2,11 @@
 
 A layout is ``num_bins`` half-open intervals ``[edges[k], edges[k + 1])`` over
 ``[depth_min, depth_max)`` metres along the camera's optical axis (the camera-frame ``z``, not the
-ray length). The lifting places bin ``k``'s pseudo point at the bin centre
-``(edges[k] + edges[k + 1]) / 2``; the depth loss labels a LiDAR depth ``d`` with the bin whose
-interval contains it. Both read the same edges, so a return lands in the bin whose pseudo point is
-nearest to it along the ray (for the uniform layout).
+ray length). The depth loss labels a LiDAR depth ``d`` with the bin whose interval contains it. The
+lifting places bin ``k``'s pseudo point at :func:`lifting_depths`: the bin **start** ``edges[k]``
+(``anchor='start'``, the release: ``1 + k * 44 / 92`` for the paper's bins, 1.0 ... 44.52 m; 45 m
+is never reached) or, as an option, the bin centre ``(edges[k] + edges[k + 1]) / 2``
+(``anchor='centre'``, the point of the interval nearest to every return it labels).
 
 Layouts:
 
@@ -20,6 +21,8 @@ import torch
 from torch import Tensor
 
 DEPTH_BIN_MODES = ('uniform', 'lid')
+#: Where in its bin the lifting puts a pseudo point: the release's bin start, or the bin centre.
+DEPTH_BIN_ANCHORS = ('start', 'centre')
 
 
 def check_depth_bins(depth_min: float, depth_max: float, num_bins: int, mode: str) -> None:
@@ -42,7 +45,7 @@ def depth_bin_edges(
 ) -> Tensor:
     """Bin edges in metres, float64 tensor of shape ``(num_bins + 1,)``, increasing."""
     check_depth_bins(depth_min, depth_max, num_bins, mode)
-    k = torch.arange(num_bins + 1, dtype=torch.float64)
+    k = torch.arange(num_bins + 1, dtype=torch.float64, device='cpu')  # also under torch.device('meta')
     if mode == 'uniform':
         frac = k / num_bins
     else:  # 'lid'
@@ -53,9 +56,37 @@ def depth_bin_edges(
 def depth_bin_centres(
     depth_min: float = 1.0, depth_max: float = 45.0, num_bins: int = 92, mode: str = 'uniform'
 ) -> Tensor:
-    """Bin centres in metres, float64 tensor of shape ``(num_bins,)``: where lifting puts a bin."""
+    """Bin centres in metres, float64 tensor of shape ``(num_bins,)`` (the lifting's
+    ``anchor='centre'`` option)."""
     edges = depth_bin_edges(depth_min, depth_max, num_bins, mode)
     return 0.5 * (edges[:-1] + edges[1:])
+
+
+def lifting_depths(
+    depth_min: float = 1.0,
+    depth_max: float = 45.0,
+    num_bins: int = 92,
+    mode: str = 'uniform',
+    anchor: str = 'start',
+) -> Tensor:
+    """Camera-``z`` depth (metres) of the pseudo point of every bin, float32 ``(num_bins,)``.
+
+    float32 as the release builds its frustum grids, whatever the model's dtype. ``anchor='start'``
+    with the uniform layout computes ``depth_min + k * step`` in float32 with ``step = (depth_max -
+    depth_min) / num_bins`` rounded to float32 once (the release's values bit for bit); every other
+    combination is the float64 value of :func:`depth_bin_edges` / :func:`depth_bin_centres` rounded
+    to float32.
+    """
+    if anchor not in DEPTH_BIN_ANCHORS:
+        raise ValueError(f'depth bin anchor {anchor!r} is unknown; allowed: {DEPTH_BIN_ANCHORS}')
+    check_depth_bins(depth_min, depth_max, num_bins, mode)
+    if anchor == 'start' and mode == 'uniform':
+        f32 = dict(dtype=torch.float32, device='cpu')
+        step = torch.tensor((depth_max - depth_min) / num_bins, **f32)
+        return torch.arange(num_bins, **f32) * step + torch.tensor(depth_min, **f32)
+    if anchor == 'start':
+        return depth_bin_edges(depth_min, depth_max, num_bins, mode)[:-1].float()
+    return depth_bin_centres(depth_min, depth_max, num_bins, mode).float()
 
 
 def depth_to_bin(depth: Tensor, edges: Tensor) -> Tensor:

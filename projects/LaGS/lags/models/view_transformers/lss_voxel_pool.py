@@ -4,9 +4,12 @@ Two steps, so that the geometry work is done once per batch of camera geometry:
 
 1. :func:`build_pooling_plan` turns the frustum points ``(B, N, D, h, w, 3)`` into a
    :class:`LSSPoolingPlan`: for every pseudo point that falls inside the grid, its index in the
-   depth tensor, its feature cell and its voxel, sorted by voxel. Points outside the grid are
-   dropped, not clamped (points behind the camera cannot occur: depth bins are positive).
-2. :func:`lss_voxel_pool` sums ``depth[b, n, k, r, c] * context[b, n, :, r, c]`` into each voxel.
+   depth tensor, its feature cell and its voxel, sorted by voxel. The voxel index is the release's
+   ``((p - grid_min) / voxel_size).to(int64)`` in float32, truncation toward zero (``floor`` is an
+   option, :func:`voxel_coords`); points with an index outside ``[0, shape)`` are dropped, not
+   clamped (points behind the camera cannot occur: depth bins are positive).
+2. :func:`lss_voxel_pool` sums ``depth[b, n, k, r, c] * context[b, n, :, r, c]`` into each voxel: a
+   plain sum (no mean, no normalisation), as the release's ``bev_pool_v2``; empty voxels are 0.
 
 The pure-PyTorch implementation never materialises the ``(points, C)`` outer product as a whole:
 it works in chunks of ``chunk_size`` points (gather the feature rows, scale by the depth
@@ -52,21 +55,67 @@ class LSSPoolingPlan:
         return int(self.point_index.numel())
 
 
+#: How a point's voxel coordinate ``(p - grid_min) / voxel_size`` becomes an index: the release's
+#: truncation toward zero (``.to(int64)``: up to one voxel below the grid's lower faces lands in voxel
+#: 0), or ``floor`` (every voxel covers exactly its half-open cell).
+VOXEL_ROUNDINGS = ('trunc', 'floor')
+
+
+def voxel_coords(
+    points: Tensor,
+    grid_min: tuple[float, float, float],
+    voxel_size: tuple[float, float, float],
+    grid_shape: tuple[int, int, int],
+    rounding: str = 'trunc',
+) -> tuple[Tensor, Tensor]:
+    """Integer voxel coordinate of every point, and whether it is inside the grid.
+
+    The division runs in the dtype of ``points`` (float32 from :func:`lss_frustum_points`, with
+    ``grid_min`` and ``voxel_size`` rounded to it, as the release's float32 buffers):
+    ``idx = round((p - grid_min) / voxel_size)`` with ``round`` given by ``rounding``.
+
+    Args:
+        points: ``(..., 3)`` positions in metres of the grid frame (x, y, z).
+        grid_min: grid corner in metres.
+        voxel_size: voxel edge lengths in metres.
+        grid_shape: ``(X, Y, Z)`` voxel counts.
+        rounding: a key of ``VOXEL_ROUNDINGS``.
+
+    Returns:
+        ``coords`` int64 ``(..., 3)`` (x, y, z) and ``inside`` bool ``(...)``: ``0 <= coords <
+        grid_shape`` on all three axes (the only filter).
+    """
+    if rounding not in VOXEL_ROUNDINGS:
+        raise ValueError(f'voxel rounding {rounding!r} is unknown; allowed: {VOXEL_ROUNDINGS}')
+    if points.shape[-1] != 3 or not points.is_floating_point():
+        raise ValueError(f'points must be floating (..., 3), got {tuple(points.shape)} {points.dtype}')
+    gmin = torch.as_tensor(grid_min, dtype=points.dtype, device=points.device)
+    vsize = torch.as_tensor(voxel_size, dtype=points.dtype, device=points.device)
+    rel = (points - gmin) / vsize
+    if rounding == 'floor':
+        rel = rel.floor()
+    coords = rel.to(torch.int64)  # truncation toward zero
+    shape = torch.as_tensor(grid_shape, dtype=torch.int64, device=points.device)
+    inside = ((coords >= 0) & (coords < shape)).all(dim=-1)
+    return coords, inside
+
+
 def build_pooling_plan(
     points: Tensor,
     grid_min: tuple[float, float, float],
     voxel_size: tuple[float, float, float],
     grid_shape: tuple[int, int, int],
+    rounding: str = 'trunc',
 ) -> LSSPoolingPlan:
     """Voxel of every pseudo point inside the grid.
 
     Args:
-        points: ``(B, N, D, h, w, 3)`` positions in metres of the grid frame (float64 preferred:
-            the voxel of a point is ``floor((p - grid_min) / voxel_size)``).
-        grid_min: grid corner in metres; voxel ``(i, j, k)`` covers
-            ``[grid_min + index * voxel_size, grid_min + (index + 1) * voxel_size)``.
+        points: ``(B, N, D, h, w, 3)`` positions in metres of the grid frame (float32 from
+            :func:`lss_frustum_points`; see :func:`voxel_coords` for the arithmetic).
+        grid_min: grid corner in metres.
         voxel_size: voxel edge lengths in metres.
         grid_shape: ``(X, Y, Z)`` voxel counts.
+        rounding: ``'trunc'`` (the release) or ``'floor'`` (see ``VOXEL_ROUNDINGS``).
 
     Returns:
         The :class:`LSSPoolingPlan`; points with any index outside ``[0, shape)`` are dropped.
@@ -74,14 +123,9 @@ def build_pooling_plan(
     if points.dim() != 6 or points.shape[-1] != 3:
         raise ValueError(f'points must have shape (B, N, D, h, w, 3), got {tuple(points.shape)}')
     bsz, ncam, nbin, h, w, _ = points.shape
-    device = points.device
-    gmin = torch.as_tensor(grid_min, dtype=torch.float64, device=device)
-    vsize = torch.as_tensor(voxel_size, dtype=torch.float64, device=device)
-    shape = torch.as_tensor(grid_shape, dtype=torch.float64, device=device)
-    rel = (points.reshape(-1, 3).to(torch.float64) - gmin).div_(vsize).floor_()
-    inside = ((rel >= 0) & (rel < shape)).all(dim=1)
+    coords, inside = voxel_coords(points.reshape(-1, 3), grid_min, voxel_size, grid_shape, rounding)
     point_index = inside.nonzero(as_tuple=True)[0]
-    coords = rel[point_index].to(torch.int64)
+    coords = coords[point_index]
     batch = point_index // (ncam * nbin * h * w)
     nx, ny, nz = grid_shape
     voxel_index = ((batch * nx + coords[:, 0]) * ny + coords[:, 1]) * nz + coords[:, 2]

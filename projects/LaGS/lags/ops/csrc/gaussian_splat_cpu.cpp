@@ -2,10 +2,12 @@
 //
 // Why it exists: the pure-PyTorch path materialises every (Gaussian, voxel) pair of a chunk and runs
 // the C-wide work as CSR sparse products, so on CPU it is bound by memory passes over pair tensors
-// and by the per-chunk sort. Here each pair is visited once, in registers: the footprint's (x, y)
-// columns are walked, the z-interval inside the cutoff ellipsoid is solved in closed form (the same
-// formulas as enumerate_pairs in gaussian_splat.py, so both paths select the same pairs), and the
-// pair's contributions go straight into the voxel accumulators. Nothing per pair is stored.
+// and by the per-chunk sort. Here each pair is visited once, in registers: the footprint box's
+// (x, y) columns are walked and, along each column, either every voxel of the box (box_scan: the
+// release's cube without a cutoff, where cutoff_sq is inf) or the z-interval inside the cutoff
+// ellipsoid, solved in closed form and clipped to the box (the same formulas as enumerate_pairs in
+// gaussian_splat.py, so both paths select the same pairs); the pair's contributions go straight into
+// the voxel accumulators. Nothing per pair is stored.
 //
 // Threads own disjoint slabs of grid rows (b * X + x), so no two threads write the same voxel; the
 // per-Gaussian sums of the backward are kept per slab and added up at the end.
@@ -27,7 +29,7 @@ constexpr int kLanes = 32;
 struct Grid {
   int64_t nx, ny, nz;
   double gmin[3], vs[3];
-  double cutoff_sq, pad;
+  double cutoff_sq, pad;  // cutoff_sq = inf: no cutoff, every voxel of the box counts
   bool box_scan;  // test every voxel of the footprint box instead of solving each column's interval
 };
 
@@ -55,7 +57,7 @@ inline void for_each_pair(const Grid& grid, const scalar_t* mu, const scalar_t* 
       const scalar_t lin = p_xz * dx + p_yz * dy;
       const scalar_t cst = p_xx * dx * dx + 2 * p_xy * dx * dy + p_yy * dy * dy;
       const int64_t column = ((batch * grid.nx + x) * grid.ny + y) * grid.nz;
-      if (grid.box_scan) {  // what a box-bounded op does: one Mahalanobis test per voxel of the box
+      if (grid.box_scan) {  // every voxel of the box, one Mahalanobis test each (q <= inf: all)
         for (int64_t z = lo[2]; z < lo[2] + size[2]; ++z) {
           const scalar_t dz = gmin2 + (static_cast<scalar_t>(z) + scalar_t(0.5)) * vs2 - mu[2];
           const scalar_t q = (p_zz * dz + 2 * lin) * dz + cst;
@@ -70,8 +72,9 @@ inline void for_each_pair(const Grid& grid, const scalar_t* mu, const scalar_t* 
       const scalar_t z_hi = mu[2] + (-lin + root) / p_zz;
       scalar_t first = std::ceil((z_lo - gmin2) / vs2 - scalar_t(0.5) - pad);
       scalar_t last = std::floor((z_hi - gmin2) / vs2 - scalar_t(0.5) + pad);
-      first = std::min(std::max(first, scalar_t(0)), static_cast<scalar_t>(grid.nz));
-      last = std::min(last, static_cast<scalar_t>(grid.nz - 1));
+      // clipped to the box's z-range (the box may be the cube, smaller than the ellipsoid's box)
+      first = std::min(std::max(first, static_cast<scalar_t>(lo[2])), static_cast<scalar_t>(grid.nz));
+      last = std::min(last, static_cast<scalar_t>(lo[2] + size[2] - 1));
       if (!(last >= first)) continue;
       const int64_t z0 = static_cast<int64_t>(first), z1 = static_cast<int64_t>(last);
       const scalar_t dz_first = gmin2 + (first + scalar_t(0.5)) * vs2 - mu[2];
@@ -85,10 +88,10 @@ inline void for_each_pair(const Grid& grid, const scalar_t* mu, const scalar_t* 
 }
 
 Grid make_grid(const std::vector<int64_t>& grid_shape, const std::vector<double>& grid_min,
-               const std::vector<double>& voxel_size, double cutoff, double pad, bool box_scan) {
+               const std::vector<double>& voxel_size, double cutoff_sq, double pad, bool box_scan) {
   TORCH_CHECK(grid_shape.size() == 3 && grid_min.size() == 3 && voxel_size.size() == 3,
               "gaussian_splat_cpu: grid_shape, grid_min and voxel_size must have 3 entries");
-  Grid grid{grid_shape[0], grid_shape[1], grid_shape[2], {}, {}, cutoff * cutoff, pad, box_scan};
+  Grid grid{grid_shape[0], grid_shape[1], grid_shape[2], {}, {}, cutoff_sq, pad, box_scan};
   for (int a = 0; a < 3; ++a) {
     grid.gmin[a] = grid_min[a];
     grid.vs[a] = voxel_size[a];
@@ -147,15 +150,17 @@ struct Gaussians {
 };
 
 // Forward sums per voxel: log_free (sum log(1 - g) over g < 1), zero_factors (count of g == 1),
-// denom (sum w), numer (V, C) (sum w e). All outputs are zero-initialised by the caller.
+// denom (sum w), density (sum g), numer (V, C) (sum w e). All outputs are zero-initialised by the
+// caller.
 template <typename scalar_t>
 void forward_impl(const Grid& grid, int64_t batch_size, const Gaussians<scalar_t>& gs,
                   torch::Tensor& log_free, torch::Tensor& zero_factors, torch::Tensor& denom,
-                  torch::Tensor& numer) {
+                  torch::Tensor& density, torch::Tensor& numer) {
   const int64_t channels = gs.channels;
   scalar_t* log_free_p = log_free.data_ptr<scalar_t>();
   scalar_t* zeros_p = zero_factors.data_ptr<scalar_t>();
   scalar_t* denom_p = denom.data_ptr<scalar_t>();
+  scalar_t* density_p = density.data_ptr<scalar_t>();
   scalar_t* numer_p = numer.data_ptr<scalar_t>();
   at::parallel_for(0, batch_size * grid.nx, 1, [&](int64_t row_begin, int64_t row_end) {
     for (int64_t j = 0; j < gs.planned; ++j) {
@@ -164,6 +169,10 @@ void forward_impl(const Grid& grid, int64_t batch_size, const Gaussians<scalar_t
       const scalar_t* e = gs.features + gi * channels;
       gs.pairs(grid, j, row_begin, row_end, [&](int64_t v, scalar_t, scalar_t, scalar_t, scalar_t q) {
         const scalar_t g = std::exp(scalar_t(-0.5) * q);
+        // A pair whose g underflows to 0 adds exactly nothing (log1p(-0) = 0, w = 0, w e = 0 for
+        // finite e): skip its C-wide work. The release's cube has many (its far tails along the
+        // short axes of elongated Gaussians, q > ~208 in float32).
+        if (g == 0) return;
         if (g >= 1) {
           zeros_p[v] += 1;
         } else {
@@ -171,6 +180,7 @@ void forward_impl(const Grid& grid, int64_t batch_size, const Gaussians<scalar_t
         }
         const scalar_t w = k * g;
         denom_p[v] += w;
+        density_p[v] += g;
         scalar_t* out = numer_p + v * channels;
 #pragma omp simd
         for (int64_t c = 0; c < channels; ++c) out[c] += w * e[c];
@@ -212,6 +222,7 @@ void backward_impl(const Grid& grid, int64_t batch_size, const Gaussians<scalar_
         scalar_t mom[12] = {0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
         auto visit = [&](int64_t v, scalar_t dx, scalar_t dy, scalar_t dz, scalar_t q) {
           const scalar_t g = std::exp(scalar_t(-0.5) * q);
+          if (g == 0) return;  // every term below is a multiple of g (exactly 0), see forward_impl
           const scalar_t w = k * g;
           const scalar_t r = ratio_p[v];
           const scalar_t* gf = grad_feat_p + v * channels;
@@ -267,31 +278,32 @@ std::vector<torch::Tensor> splat_forward(torch::Tensor means, torch::Tensor prec
                                          torch::Tensor order, torch::Tensor lo, torch::Tensor size,
                                          torch::Tensor batch, int64_t batch_size,
                                          std::vector<int64_t> grid_shape, std::vector<double> grid_min,
-                                         std::vector<double> voxel_size, double cutoff, double pad,
+                                         std::vector<double> voxel_size, double cutoff_sq, double pad,
                                          bool box_scan) {
   check_inputs(means, precision, weight_scale, features, order, lo, size);
-  const Grid grid = make_grid(grid_shape, grid_min, voxel_size, cutoff, pad, box_scan);
+  const Grid grid = make_grid(grid_shape, grid_min, voxel_size, cutoff_sq, pad, box_scan);
   const int64_t voxels = batch_size * grid.nx * grid.ny * grid.nz;
   auto log_free = torch::zeros({voxels}, means.options());
   auto zero_factors = torch::zeros({voxels}, means.options());
   auto denom = torch::zeros({voxels}, means.options());
+  auto density = torch::zeros({voxels}, means.options());
   auto numer = torch::zeros({voxels, features.size(1)}, means.options());
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "gaussian_splat_cpu_forward", [&] {
     const Gaussians<scalar_t> gs(means, precision, weight_scale, features, order, lo, size, batch);
-    forward_impl<scalar_t>(grid, batch_size, gs, log_free, zero_factors, denom, numer);
+    forward_impl<scalar_t>(grid, batch_size, gs, log_free, zero_factors, denom, density, numer);
   });
-  return {log_free, zero_factors, denom, numer};
+  return {log_free, zero_factors, denom, density, numer};
 }
 
 std::vector<torch::Tensor> splat_backward(
     torch::Tensor means, torch::Tensor precision, torch::Tensor weight_scale, torch::Tensor features,
     torch::Tensor order, torch::Tensor lo, torch::Tensor size, torch::Tensor batch, int64_t batch_size,
     std::vector<int64_t> grid_shape, std::vector<double> grid_min, std::vector<double> voxel_size,
-    double cutoff, double pad, bool box_scan, torch::Tensor grad_feat, torch::Tensor ratio,
+    double cutoff_sq, double pad, bool box_scan, torch::Tensor grad_feat, torch::Tensor ratio,
     torch::Tensor grad_denom,
     torch::Tensor grad_occ_total, torch::Tensor zero_factors, torch::Tensor free_all) {
   check_inputs(means, precision, weight_scale, features, order, lo, size);
-  const Grid grid = make_grid(grid_shape, grid_min, voxel_size, cutoff, pad, box_scan);
+  const Grid grid = make_grid(grid_shape, grid_min, voxel_size, cutoff_sq, pad, box_scan);
   const int64_t voxels = batch_size * grid.nx * grid.ny * grid.nz;
   TORCH_CHECK(grad_feat.is_contiguous() && grad_feat.size(0) == voxels &&
                   grad_feat.size(1) == features.size(1),
@@ -316,6 +328,6 @@ std::vector<torch::Tensor> splat_backward(
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &splat_forward, "Fused CPU splat: per-voxel sums (log_free, zero_factors, denom, numer)");
+  m.def("forward", &splat_forward, "Fused CPU splat: per-voxel sums (log_free, zero_factors, denom, density, numer)");
   m.def("backward", &splat_backward, "Fused CPU splat backward: per-Gaussian gradient sums");
 }

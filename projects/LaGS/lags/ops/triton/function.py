@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 import triton
 from torch import Tensor
@@ -45,9 +47,10 @@ class TritonSplatFunction(torch.autograd.Function):
     """Splat over bricks; inputs flattened over (B, G), as ``_GaussianSplatFunction`` takes them.
 
     forward(means (N, 3), precision (N, 3, 3), weight_scale (N,), features (N, C), boxes (N, 6) int32
-    first / last voxel per axis, grid (7,) grid_min, voxel_size, cutoff**2, plan) -> occ
-    (B, X, Y, Z), feat (B, C, X, Y, Z) channels-last, in the dtype of ``means`` (float32 / float64;
-    ``features`` may be bf16 / fp16, accumulated in that dtype).
+    first / last voxel per axis, grid (8,) grid_min, voxel_size, cutoff**2 (inf: none), weight_eps,
+    plan) -> occ (B, X, Y, Z), feat (B, C, X, Y, Z) channels-last, and without gradients density and
+    weight sum (B, X, Y, Z), in the dtype of ``means`` (float32 / float64; ``features`` may be
+    bf16 / fp16, accumulated in that dtype).
     """
 
     @staticmethod
@@ -58,15 +61,15 @@ class TritonSplatFunction(torch.autograd.Function):
             (means, precision.flatten(1)[:, _UPPER], weight_scale.unsqueeze(1)), 1
         ).contiguous()
         total_voxels = plan.batch_size * plan.grid_shape[0] * plan.grid_shape[1] * plan.grid_shape[2]
-        occ, log_free, zero_factors, denom = (
-            torch.empty(total_voxels, dtype=dtype, device=means.device) for _ in range(4)
+        occ, log_free, zero_factors, denom, density = (
+            torch.empty(total_voxels, dtype=dtype, device=means.device) for _ in range(5)
         )
         feat = torch.empty(total_voxels, channels, dtype=dtype, device=means.device)
         consts = _launch_constants(plan, channels)
         launch = (plan.num_bricks, max(1, -(-channels // consts['BLOCK_C'])))  # C = 0: occupancy only
         kernels.splat_forward_kernel[launch](
             params, boxes, features, grid, plan.order, plan.offsets, plan.members,
-            occ, log_free, zero_factors, denom, feat, GAUSSIANS=CHUNK_GAUSSIANS, **consts,
+            occ, log_free, zero_factors, denom, density, feat, GAUSSIANS=CHUNK_GAUSSIANS, **consts,
         )  # fmt: skip
         ctx.plan = plan
         ctx.save_for_backward(
@@ -75,10 +78,12 @@ class TritonSplatFunction(torch.autograd.Function):
         nx, ny, nz = plan.grid_shape
         occ_out = occ.view(plan.batch_size, nx, ny, nz)
         feat_out = feat.view(plan.batch_size, nx, ny, nz, channels).permute(0, 4, 1, 2, 3)
-        return occ_out, feat_out
+        density, weight_sum = density.view_as(occ_out), denom.clone().view_as(occ_out)
+        ctx.mark_non_differentiable(density, weight_sum)
+        return occ_out, feat_out, density, weight_sum
 
     @staticmethod
-    def backward(ctx, grad_occ, grad_feat):
+    def backward(ctx, grad_occ, grad_feat, _grad_density, _grad_weight_sum):
         plan: BrickPlan = ctx.plan
         params, boxes, features, grid, precision, occ, log_free, zero_factors, denom, feat = ctx.saved_tensors
         dtype, channels = occ.dtype, features.shape[1]
@@ -132,20 +137,24 @@ def splat_triton(
     grid_min: Tensor,
     voxel_size: Tensor,
     grid_shape: tuple[int, int, int],
-    cutoff: float,
+    cutoff: float | None,
     brick: tuple[int, int, int] = BRICK_SHAPE,
-) -> tuple[Tensor, Tensor]:
+    weight_eps: float = 1e-8,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``splat_with_footprints`` on the Triton engine (same arguments and returns).
 
     Args:
         means: (B, G, 3) metres, float32 or float64 (the compute dtype). precision: (B, G, 3, 3)
             m^-2. weight_scale: (B, G) m^-3. features: (B, G, C), the compute dtype or bf16 / fp16
             (read as is, accumulated in the compute dtype). lo, size: (B, G, 3) int64 boxes.
-        grid_min, voxel_size: (3,) metres. grid_shape: (X, Y, Z). cutoff: Mahalanobis radius.
-        brick: voxels per brick (powers of two), see :mod:`.plan`.
+        grid_min, voxel_size: (3,) metres. grid_shape: (X, Y, Z). cutoff: Mahalanobis radius, or
+        None (every box voxel counts). brick: voxels per brick (powers of two), see :mod:`.plan`.
+        weight_eps: the feature average is 0 where the weight sum is <= this (the caller passes the
+        release's 1e-8 from the op's options).
 
     Returns:
-        occ (B, X, Y, Z), feat (B, C, X, Y, Z) (channels-last memory), in the compute dtype.
+        occ (B, X, Y, Z), feat (B, C, X, Y, Z) (channels-last memory), density and weight sum
+        (B, X, Y, Z) without gradients, in the compute dtype.
     """
     bsz, num, channels = features.shape
     dtype = means.dtype
@@ -156,7 +165,11 @@ def splat_triton(
         (
             grid_min.to(dtype),
             voxel_size.to(dtype),
-            torch.tensor([float(cutoff) ** 2], dtype=dtype, device=means.device),
+            torch.tensor(
+                [math.inf if cutoff is None else float(cutoff) ** 2, float(weight_eps)],
+                dtype=dtype,
+                device=means.device,
+            ),
         )
     ).contiguous()
     return TritonSplatFunction.apply(

@@ -2,11 +2,11 @@
 
 One program owns one voxel brick (``BRICK_X x BRICK_Y x BRICK_Z`` voxels, powers of two) of one
 batch element and walks the brick's list of Gaussians (CSR ``offsets`` / ``members``, built with
-torch ops in :mod:`.plan`), evaluating the Mahalanobis test at every voxel of the brick at once
-(a block of ``BRICK_X * BRICK_Y * BRICK_Z`` lanes; the forward takes 16 Gaussians at a time), so
-nothing per (Gaussian, voxel) pair is ever stored. Sums are kept in registers in the accumulation
-dtype (float32, or float64 for float64 inputs) whatever the feature dtype (bf16 / fp16 features
-are upcast on load).
+torch ops in :mod:`.plan`), evaluating the box test (and, with a cutoff, the Mahalanobis test) at
+every voxel of the brick at once (a block of ``BRICK_X * BRICK_Y * BRICK_Z`` lanes; the forward
+takes 16 Gaussians at a time), so nothing per (Gaussian, voxel) pair is ever stored. Sums are kept
+in registers in the accumulation dtype (float32, or float64 for float64 inputs) whatever the
+feature dtype (bf16 / fp16 features are upcast on load).
 
 * forward: grid (bricks, channel blocks). Each program takes its brick's Gaussians 16 at a time:
   the Mahalanobis test, ``g`` and ``w`` as (16 Gaussians x brick voxels) tiles, the occupancy and
@@ -41,8 +41,9 @@ BOX_COLUMNS = tl.constexpr(6)
 #: triangle, 6), padded to a power of two for the packed reduction.
 SUM_COLUMNS = 16
 SUMS_USED = tl.constexpr(10)
-#: Entries of the grid constants vector: grid_min (3), voxel_size (3), cutoff**2.
-GRID_CONSTANTS = 7
+#: Entries of the grid constants vector: grid_min (3), voxel_size (3), cutoff**2 (inf: no cutoff,
+#: every box voxel counts), weight_eps (the feature average is 0 where the weight sum is <= it).
+GRID_CONSTANTS = 8
 
 
 @triton.jit
@@ -164,7 +165,7 @@ def _chunk_terms(
 @triton.jit
 def splat_forward_kernel(
     params_ptr, boxes_ptr, features_ptr, grid_ptr, brick_order_ptr, offsets_ptr, members_ptr,
-    occ_ptr, log_free_ptr, zero_factors_ptr, denom_ptr, feat_ptr,
+    occ_ptr, log_free_ptr, zero_factors_ptr, denom_ptr, density_ptr, feat_ptr,
     C, NX, NY, NZ, NBX, NBY, NBZ,
     BRICK_X: tl.constexpr, BRICK_Y: tl.constexpr, BRICK_Z: tl.constexpr, BLOCK_C: tl.constexpr,
     GAUSSIANS: tl.constexpr,
@@ -178,10 +179,12 @@ def splat_forward_kernel(
     cx = tl.load(grid_ptr + 0) + (x.to(cutoff_sq.dtype) + 0.5) * tl.load(grid_ptr + 3)
     cy = tl.load(grid_ptr + 1) + (y.to(cutoff_sq.dtype) + 0.5) * tl.load(grid_ptr + 4)
     cz = tl.load(grid_ptr + 2) + (z.to(cutoff_sq.dtype) + 0.5) * tl.load(grid_ptr + 5)
+    weight_eps = tl.load(grid_ptr + 7)
     zero = cx * 0.0  # accumulators in the compute dtype of the geometry
     log_free = zero
     zero_factors = zero
     denom = zero
+    density = zero
     numer = zero[:, None] * channel[None, :].to(cx.dtype)
     start = tl.load(offsets_ptr + brick)
     stop = tl.load(offsets_ptr + brick + 1)
@@ -194,13 +197,14 @@ def splat_forward_kernel(
         zero_factors += tl.sum(is_zero.to(cx.dtype), 0)
         w = k[:, None] * g  # (GAUSSIANS, voxels)
         denom += tl.sum(w, 0)
+        density += tl.sum(g, 0)
         e = tl.load(
             features_ptr + gaussian.to(tl.int64)[:, None] * C + channel[None, :],
             mask=listed[:, None] & channel_ok[None, :], other=0.0,
         ).to(cx.dtype)  # fmt: skip
         numer += tl.dot(tl.trans(w), e, input_precision='ieee')  # sum_i w_iv e_i
     occ = tl.where(zero_factors > 0, 1.0, _one_minus_exp(log_free))
-    scale = tl.where(denom > 0, occ / tl.where(denom > 0, denom, 1.0), 0.0)
+    scale = tl.where(denom > weight_eps, occ / tl.where(denom > weight_eps, denom, 1.0), 0.0)
     out = flat[:, None] * C + channel[None, :]
     tl.store(feat_ptr + out, numer * scale[:, None], mask=valid[:, None] & channel_ok[None, :])
     first = valid & ((flat * 0 + tl.program_id(1)) == 0)
@@ -208,6 +212,7 @@ def splat_forward_kernel(
     tl.store(log_free_ptr + flat, log_free, mask=first)
     tl.store(zero_factors_ptr + flat, zero_factors, mask=first)
     tl.store(denom_ptr + flat, denom, mask=first)
+    tl.store(density_ptr + flat, density, mask=first)
 
 
 @triton.jit
@@ -246,7 +251,9 @@ def splat_backward_kernel(
             tl.load(grad_feat_ptr + at, mask=ok, other=0.0) * tl.load(feat_ptr + at, mask=ok, other=0.0), 1
         )
     grad_dot_avg = dot / tl.where(occ > 0, occ, 1.0)
-    ratio = tl.where(denom > 0, occ / tl.where(denom > 0, denom, 1.0), 0.0)  # d feat / d numer
+    weight_eps = tl.load(grid_ptr + 7)
+    gated = denom > weight_eps
+    ratio = tl.where(gated, occ / tl.where(gated, denom, 1.0), 0.0)  # d feat / d numer
     grad_denom = -ratio * grad_dot_avg
     grad_occ_total = grad_occ + grad_dot_avg  # dL/docc through both outputs
     free_all = tl.exp(log_free)

@@ -2,7 +2,7 @@
 
 The grid (X, Y, Z) of every batch element is cut into bricks of ``brick`` voxels (the last bricks of
 an axis may stick out of the grid; their outside voxels are masked in the kernels). A Gaussian is
-listed in every brick its footprint box (:func:`lags.ops.gaussian_splat.tight_footprint`) touches:
+listed in every brick its footprint box (:func:`lags.ops.gaussian_splat.cube_footprint`) touches:
 the (Gaussian, brick) pairs are expanded with ``repeat_interleave``, sorted by brick (stable, so
 within a brick the Gaussians keep their order and the forward is deterministic) and indexed by CSR
 offsets. Bricks are launched busiest first (longest-processing-time order), so the few crowded
