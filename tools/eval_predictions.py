@@ -9,7 +9,8 @@ Every frame of the info file must have ``<PRED_DIR>/<scene>/<token>.npz`` with `
 ``pano_inst`` (integers over the GT grid); ``<scene>`` is the info's ``scene_token`` (or the key
 given by ``--scene-key``). ``--layout`` (required, never guessed) states the stored axis order:
 ``ours`` [X, Y, Z] (the GT grid's, what ``Occ4DPanopticMetric(save_dir=...)`` writes) or
-``official`` [Z, Y, X] (the authors' release). A missing or malformed file stops the evaluation
+``official`` [Z, Y, X] (the authors' release: -1 = no instance and track ids from 0, read as our
+ids + 1 so that track 0 stays an instance). A missing or malformed file stops the evaluation
 with its name: a silently skipped frame would inflate the scores, and a frame the info file lists
 twice would count twice, so that stops it too. GT comes from each info's ``occ_path``
 (``labels.npz`` with ``semantics``, ``instances`` and the mask keys), relative to ``--data-root``.
@@ -185,6 +186,44 @@ def load_gt(path: Path, mask_keys: Sequence[str]) -> tuple[np.ndarray, np.ndarra
     return arrays[GT_SEM_KEY], arrays[GT_INST_KEY], mask
 
 
+def checked_frames(
+    pred_dir: str | Path, ann_file: str | Path, scene_key: str = 'scene_token'
+) -> list[tuple[dict, Path]]:
+    """(info, prediction file) of every frame of ``ann_file``, in the info file's order.
+
+    Each info has a token, scene, integer ``frame_idx`` and ``occ_path``; no frame is listed twice
+    (:func:`check_unique_frames`) and every prediction file exists (also used by
+    ``tools/analysis/track_report.py``).
+
+    Raises:
+        KeyError / InputFileError: as :func:`evaluate` (the info and file named).
+        PredictionFileError: prediction files are missing (counted, the first few named).
+    """
+    infos = load_infos(ann_file)
+    frames = []
+    for index, info in enumerate(infos):
+        missing = [k for k in ('token', scene_key, 'frame_idx', 'occ_path') if k not in info]
+        if missing:
+            raise KeyError(f'{ann_file}: info {index} ({info.get("token", "no token")}) lacks {missing}')
+        if not isinstance(info['frame_idx'], numbers.Integral) or isinstance(info['frame_idx'], bool):
+            raise InputFileError(
+                f'{ann_file}: info {index} ({info["token"]}) has frame_idx {info["frame_idx"]!r}, '
+                'not an integer'
+            )
+        frames.append((info, prediction_path(pred_dir, info[scene_key], info['token'])))
+    check_unique_frames(
+        [(info[scene_key], int(info['frame_idx']), info['token']) for info, _ in frames], ann_file
+    )
+    absent = [path for _, path in frames if not path.is_file()]
+    if absent:
+        listed = ', '.join(str(p) for p in absent[:MAX_LISTED_MISSING])
+        raise PredictionFileError(
+            f'{len(absent)} of {len(frames)} prediction files are missing: {listed}'
+            + (' ...' if len(absent) > MAX_LISTED_MISSING else '')
+        )
+    return frames
+
+
 def evaluate(
     pred_dir: str | Path,
     ann_file: str | Path,
@@ -215,29 +254,7 @@ def evaluate(
         raise ValueError(f'layout must be one of {LAYOUTS}, got {layout!r}')
     preset = DATASETS[dataset]
     data_root = Path(ann_file).parent if data_root is None else Path(data_root)
-    infos = load_infos(ann_file)
-
-    frames = []
-    for index, info in enumerate(infos):
-        missing = [k for k in ('token', scene_key, 'frame_idx', 'occ_path') if k not in info]
-        if missing:
-            raise KeyError(f'{ann_file}: info {index} ({info.get("token", "no token")}) lacks {missing}')
-        if not isinstance(info['frame_idx'], numbers.Integral) or isinstance(info['frame_idx'], bool):
-            raise InputFileError(
-                f'{ann_file}: info {index} ({info["token"]}) has frame_idx {info["frame_idx"]!r}, '
-                'not an integer'
-            )
-        frames.append((info, prediction_path(pred_dir, info[scene_key], info['token'])))
-    check_unique_frames(
-        [(info[scene_key], int(info['frame_idx']), info['token']) for info, _ in frames], ann_file
-    )
-    absent = [path for _, path in frames if not path.is_file()]
-    if absent:
-        listed = ', '.join(str(p) for p in absent[:MAX_LISTED_MISSING])
-        raise PredictionFileError(
-            f'{len(absent)} of {len(frames)} prediction files are missing: {listed}'
-            + (' ...' if len(absent) > MAX_LISTED_MISSING else '')
-        )
+    frames = checked_frames(pred_dir, ann_file, scene_key)
 
     accumulators = {
         region: STQAccumulator(
@@ -280,7 +297,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
         required=True,
         choices=LAYOUTS,
         help="axis order of the stored arrays: 'ours' [X, Y, Z] (what our metric writes) or "
-        "'official' [Z, Y, X] (the authors' release); required, never guessed from the shapes",
+        "'official' [Z, Y, X], -1 = no instance, track ids from 0 (the authors' release); required, "
+        'never guessed from the shapes',
     )
     parser.add_argument('--ann-file', required=True, help='mmdet3d v2 info file (.pkl / .json) of the split')
     parser.add_argument(
