@@ -79,7 +79,8 @@ def load_config(args: argparse.Namespace):
         raise SystemExit(f'config file {args.config!r} does not exist')
     cfg = Config.fromfile(args.config)
     if args.cfg_options:
-        cfg.merge_from_dict(args.cfg_options)
+        with exit_on_config_errors():
+            merge_cfg_options(cfg, args.cfg_options, args.config)
     cfg.launcher = args.launcher
     if getattr(args, 'allow_partial_load', False):
         cfg.load_from_partial = dict(allow_all=True)
@@ -90,11 +91,31 @@ def load_config(args: argparse.Namespace):
 def exit_on_user_errors() -> Iterator[None]:
     """Turns the errors that name their cause (non-finite training, a checkpoint that does not fit
     or cannot be read) into ``SystemExit`` with that message, without a traceback."""
+    from lags.apis.config_checks import ConfigOverrideError
     from lags.engine import CheckpointMismatchError, CheckpointReadError, LaGSNonFiniteError
 
     try:
         yield
-    except (LaGSNonFiniteError, CheckpointMismatchError, CheckpointReadError) as exc:
+    except (LaGSNonFiniteError, CheckpointMismatchError, CheckpointReadError, ConfigOverrideError) as exc:
+        raise SystemExit(f'error: {exc}') from None
+
+
+def merge_cfg_options(cfg, options: dict | None, source: str):
+    """``cfg.merge_from_dict(options)`` after refusing keys it would ignore (a typo, a base-config
+    variable already substituted): ``lags.apis.config_checks``."""
+    from lags.apis.config_checks import merge_cfg_options as merge
+
+    return merge(cfg, options, source)
+
+
+@contextlib.contextmanager
+def exit_on_config_errors() -> Iterator[None]:
+    """A refused override or component argument becomes ``SystemExit`` with its message."""
+    from lags.apis.config_checks import ConfigOverrideError
+
+    try:
+        yield
+    except ConfigOverrideError as exc:
         raise SystemExit(f'error: {exc}') from None
 
 
@@ -111,9 +132,13 @@ def build_runner(cfg):
     from mmengine.registry import RUNNERS
 
     import lags  # noqa: F401  (registers LaGSRunner and the checkpoint loader)
+    from lags.apis.config_checks import check_component_args
 
     if 'runner_type' not in cfg:
         cfg.runner_type = 'LaGSRunner'
+    with exit_on_config_errors():
+        # hook and loop arguments are otherwise first used after an epoch (a CheckpointHook typo)
+        check_component_args(cfg, cfg.filename or 'the config')
     return RUNNERS.build(cfg)
 
 
@@ -124,6 +149,15 @@ def add_inference_model_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('checkpoint', nargs='?', default=None, help='checkpoint (default: fresh weights)')
     parser.add_argument('--device', default='cpu', help="'cpu', 'cuda' or 'cuda:i'")
     parser.add_argument('--cfg-options', nargs='+', action=DictAction, metavar='KEY=VALUE')
+
+
+def check_frame_count(value: int | None, flag: str) -> None:
+    """A frame-count flag is None (all frames) or >= 1: a negative count would slice off frames from
+    the end (``frames[:-1]`` drops the last) and 0 would run nothing."""
+    if value is not None and value < 1:
+        raise SystemExit(
+            f'error: {flag} {value}: give a positive number of frames, or leave {flag} out for all frames'
+        )
 
 
 def hide_gpus_for_cpu(device: str) -> None:

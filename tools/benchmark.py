@@ -99,11 +99,10 @@ def main() -> None:
     from mmengine.structures import InstanceData
 
     import lags  # noqa: F401  (registration)
+    from lags.apis.config_checks import merge_cfg_options
     from lags.datasets.transforms import LaGSGridFrame
 
-    cfg = Config.fromfile(args.config)
-    if args.cfg_options:
-        cfg.merge_from_dict(args.cfg_options)
+    cfg = merge_cfg_options(Config.fromfile(args.config), args.cfg_options, args.config)
     init_default_scope(cfg.get('default_scope', 'mmdet3d'))
     device = torch.device(args.device)
     model = MODELS.build(cfg.model).to(device)

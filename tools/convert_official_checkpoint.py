@@ -5,9 +5,15 @@
 
 The EMA weights (``state_dict``, what the authors evaluate) are converted; ``--raw`` takes the
 non-averaged ``current_model_state`` instead. Every official key is mapped (packed q/k/v split, 3-D
-kernels moved to our (X, Y, Z) layout); with ``--config`` the result must also load strictly into that
-config's model. Any refusal (a missing, unexpected or mis-shaped key, a file that is no Lightning
-checkpoint, a Waymo checkpoint given a nuScenes config) names the keys at fault and writes nothing.
+kernels moved to our (X, Y, Z) layout) and every floating tensor must be finite (a NaN weight would
+make every frame "free"). With ``--config`` the result must load strictly into that config's model;
+without it, its keys and shapes must fit the paper config of the detected variant
+(``configs/lags/lags-2s_<backbone>_8xb1-12e_occ3d-<nus|waymo>-panoptic-stage<1|2>.py``, built on the
+meta device: nothing allocated); where that config is not found, the tool says the result is
+unchecked and records ``checked_config=None``. Any refusal (a missing, unexpected or mis-shaped key, a
+non-finite tensor, a file that is no Lightning checkpoint, a Waymo checkpoint given a nuScenes config,
+an output path that is a folder or under a file) names the keys or path at fault and writes
+nothing; the output path is checked before the conversion starts.
 The output's ``meta`` names the source file, its SHA-256, the detected variant and which weights
 were taken; ``tools/test.py CONFIG OUT.pth`` and ``load_from`` accept it.
 
@@ -18,11 +24,21 @@ side, do not redistribute the converted file under other terms.
 from __future__ import annotations
 
 import argparse
+import os
 import os.path as osp
 import sys
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 from mmengine.config import DictAction
+
+#: The paper configs, one per released variant (``backbone``, ``dataset``, ``stage`` of
+#: ``lags.models.official.checkpoint.OfficialVariant``): what a conversion without --config checks.
+PAPER_CONFIG_DIR = osp.join(osp.dirname(osp.dirname(osp.abspath(__file__))), 'configs', 'lags')
+PAPER_CONFIG_NAME = 'lags-2s_{backbone}_8xb1-12e_occ3d-{data}-panoptic-stage{stage}.py'
+DATASET_IN_CONFIG_NAME = {'nuscenes': 'nus', 'waymo': 'waymo'}
+STAGE_IN_CONFIG_NAME = {'f1': 1, 'f3': 2}
+#: How many non-finite tensors a refusal names.
+MAX_LISTED_TENSORS = 10
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -37,21 +53,81 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def build_model(config: str, cfg_options: dict | None):
-    """The config's model on CPU (weights not loaded)."""
+def build_model(config: str, cfg_options: dict | None, device: str = 'cpu'):
+    """The config's model on ``device`` (weights not loaded; ``'meta'``: nothing allocated)."""
+    import torch
     from mmdet3d.registry import MODELS
     from mmengine.config import Config
     from mmengine.registry import init_default_scope
 
     import lags  # noqa: F401  (registration)
+    from lags.apis.config_checks import ConfigOverrideError, merge_cfg_options
 
     if not osp.isfile(config):
         raise SystemExit(f'error: config file {config!r} does not exist')
-    cfg = Config.fromfile(config)
-    if cfg_options:
-        cfg.merge_from_dict(cfg_options)
+    try:
+        cfg = merge_cfg_options(Config.fromfile(config), cfg_options, config)
+    except ConfigOverrideError as err:
+        raise SystemExit(f'error: {err}') from None
     init_default_scope(cfg.get('default_scope', 'mmdet3d'))
-    return MODELS.build(cfg.model)
+    with torch.device(device):
+        return MODELS.build(cfg.model)
+
+
+def paper_config(variant) -> str:
+    """The paper config of a released variant (it may be absent where the tool runs outside the repo)."""
+    name = PAPER_CONFIG_NAME.format(
+        backbone=variant.backbone,
+        data=DATASET_IN_CONFIG_NAME[variant.dataset],
+        stage=STAGE_IN_CONFIG_NAME[variant.stage],
+    )
+    return osp.join(PAPER_CONFIG_DIR, name)
+
+
+def paper_model(config: str):
+    """The model of a paper config for a key / shape check: on the meta device (nothing allocated),
+    on the CPU where a module cannot be built there (one that computes a size with ``.item()``)."""
+    try:
+        return build_model(config, None, device='meta')
+    except (RuntimeError, NotImplementedError):
+        return build_model(config, None, device='cpu')
+
+
+def check_finite(state: dict, source: str) -> None:
+    """Refuses NaN / inf in any floating tensor of the official state, naming the keys."""
+    import torch
+
+    bad = []
+    for key, value in state.items():
+        if value.is_floating_point() and value.numel() and not bool(torch.isfinite(value).all()):
+            nan = int(torch.isnan(value).sum())
+            bad.append(
+                f'{key} {tuple(value.shape)}: {nan} NaN, {int((~torch.isfinite(value)).sum()) - nan} inf'
+            )
+    if bad:
+        from lags.models.official import OfficialKeyError
+
+        listed = '; '.join(bad[:MAX_LISTED_TENSORS]) + (' ...' if len(bad) > MAX_LISTED_TENSORS else '')
+        raise OfficialKeyError(
+            f'{source}: {len(bad)} tensor(s) hold NaN or inf, which would propagate into every output '
+            f'(e.g. every voxel predicted free): {listed}. Use another checkpoint (--raw takes the '
+            'non-averaged weights, if those are finite)'
+        )
+
+
+def check_output_path(dst: str) -> None:
+    """Refuses, before any conversion, an output that is a folder or whose parent cannot be made."""
+    if osp.isdir(dst):
+        raise SystemExit(
+            f'error: the output {dst!r} is a folder; give a file path such as {osp.join(dst, "x.pth")!r}'
+        )
+    parent = osp.dirname(osp.abspath(dst))
+    while not osp.exists(parent):
+        parent = osp.dirname(parent)
+    if not osp.isdir(parent):
+        raise SystemExit(f'error: the output {dst!r} cannot be written: {parent!r} is a file, not a folder')
+    if not os.access(parent, os.W_OK):
+        raise SystemExit(f'error: the output {dst!r} cannot be written: no write permission in {parent!r}')
 
 
 def convert(args: argparse.Namespace) -> dict:
@@ -67,7 +143,9 @@ def convert(args: argparse.Namespace) -> dict:
     )
 
     state, extras = read_official_checkpoint(args.src, raw=args.raw)
+    check_finite(state, args.src)
     variant = detect_variant(state, args.src)
+    checked = args.config
     if args.config:
         model = build_model(args.config, args.cfg_options)
         check_dataset(variant, int(model.encoder.num_classes), args.config)
@@ -75,6 +153,16 @@ def convert(args: argparse.Namespace) -> dict:
     if args.config:
         check_fits_model(converted, model, args.src)
         model.load_state_dict(converted, strict=True)
+    else:
+        checked = paper_config(variant)
+        if osp.isfile(checked):
+            check_fits_model(converted, paper_model(checked), f'{args.src} ({checked})')
+        else:
+            print(
+                f'WARNING: {checked} (the paper config of {variant.name}) is not found: the keys and shapes '
+                'are NOT checked against a model; pass --config to check them'
+            )
+            checked = None
     meta = dict(
         source=osp.abspath(args.src),
         source_sha256=sha256_of(args.src),
@@ -82,25 +170,36 @@ def convert(args: argparse.Namespace) -> dict:
         weights='current_model_state (raw)' if args.raw else 'state_dict (EMA, decay 0.999)',
         official_epoch=extras.get('epoch'),
         official_global_step=extras.get('global_step'),
-        checked_config=None if args.config is None else osp.abspath(args.config),
+        checked_config=None if checked is None else osp.abspath(checked),
         licence='CC BY-NC-SA 4.0 (the released LaGS weights): non-commercial research use',
     )
     save_converted(args.dst, converted, meta)
     return meta
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     if osp.abspath(args.src) == osp.abspath(args.dst):
         raise SystemExit('error: the output would overwrite the source checkpoint')
+    check_output_path(args.dst)
+    if args.cfg_options and not args.config:
+        raise SystemExit(
+            'error: --cfg-options change the --config model; without --config they would be ignored'
+        )
     from lags.models.official import OfficialKeyError
 
     try:
         meta = convert(args)
     except (OfficialKeyError, FileNotFoundError) as err:
         raise SystemExit(f'error: {err}') from None
-    checked = f', loads strictly into {args.config}' if args.config else ''
+    if args.config:
+        checked = f', loads strictly into {args.config}'
+    elif meta['checked_config']:
+        checked = f', keys and shapes fit the paper config {meta["checked_config"]}'
+    else:
+        checked = ' (NOT checked against a config)'
     print(f'converted {meta["variant"]} ({meta["weights"]}) -> {args.dst}{checked}')
+    return meta
 
 
 if __name__ == '__main__':

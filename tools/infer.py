@@ -1,7 +1,8 @@
 """Run LaGS over recorded scenes, frame by frame, as a robot would (``lags.apis.LaGSInferencer``).
 
 ``python tools/infer.py CONFIG [CHECKPOINT] (--ann-file INFOS | --frames DIR) --out DIR
-[--layout ours|official] [--rerun FILE.rrd] [--device cpu|cuda] [--data-root DIR] [--cfg-options ...]``
+[--layout ours|official] [--rerun FILE.rrd] [--device cpu|cuda] [--data-root DIR] [--max-frames N]
+[--overwrite] [--cfg-options ...]``
 
 - ``--ann-file``: an mmdet3d v2 info file (``tools/create_data.py``); scenes run in order of first
   appearance, frames by ``frame_idx`` / timestamp, each scene a new sequence. Image paths resolve
@@ -12,6 +13,10 @@
   ``tools/eval_predictions.py --layout <same>``. Latency per frame is printed, and a summary with the
   process's peak resident memory at the end.
 - Without CHECKPOINT the config's fresh weights run (said loudly): for timing and plumbing only.
+- A non-empty ``--out`` is refused (a second run would mix its files with the first's and
+  ``eval_predictions.py`` would score the mix) unless ``--overwrite``, which removes the folder's
+  prediction files (``<scene>/*.npz``) once the inputs are checked and the model is built.
+  ``--max-frames`` must be >= 1; an info file without frames or without ``data_list`` is refused.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import argparse
 import glob
 import inspect
+import os
 import os.path as osp
 import resource
 import statistics
@@ -26,7 +32,7 @@ import sys
 import time
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
-from _cli import add_inference_model_args, exit_on_user_errors, hide_gpus_for_cpu
+from _cli import add_inference_model_args, check_frame_count, exit_on_user_errors, hide_gpus_for_cpu
 
 #: Layouts of prediction files: ours [X, Y, Z] with a marker, the authors' release [Z, Y, X]
 #: ('official'), written where ``save_prediction`` takes a ``layout`` argument.
@@ -47,8 +53,48 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         '--rerun', help='also write a Rerun recording (.rrd) of the run (needs the vis extra)'
     )
     parser.add_argument('--data-root', help="folder image paths resolve against (default: the info file's)")
-    parser.add_argument('--max-frames', type=int, default=None, help='stop after this many frames')
+    parser.add_argument(
+        '--max-frames', type=int, default=None, help='stop after this many frames (>= 1; default all)'
+    )
+    parser.add_argument(
+        '--overwrite',
+        action='store_true',
+        help='allow a non-empty --out: its prediction files (<scene>/*.npz) are removed first, so the '
+        'folder never mixes two runs',
+    )
     return parser.parse_args(argv)
+
+
+def prediction_files(out: str) -> list[str]:
+    """The prediction files (``<scene>/<token>.npz``) already in ``out``."""
+    return sorted(glob.glob(osp.join(glob.escape(out), '*', '*.npz')))
+
+
+def check_out_dir(out: str, overwrite: bool) -> list[str]:
+    """Refuses an --out that is a file, or a non-empty folder without --overwrite; returns the
+    prediction files --overwrite will remove (nothing is removed here)."""
+    if osp.exists(out) and not osp.isdir(out):
+        raise SystemExit(f'error: --out {out!r} is a file, not a folder')
+    if not osp.isdir(out) or not os.listdir(out):
+        return []
+    if not overwrite:
+        old = prediction_files(out)
+        raise SystemExit(
+            f'error: --out {out!r} is not empty ({len(old)} prediction file(s), e.g. '
+            f'{old[0] if old else sorted(os.listdir(out))[0]!r}): a second run would mix its files with '
+            'these and eval_predictions.py would score the mix. Use a new folder, or --overwrite to '
+            'remove the prediction files first'
+        )
+    return prediction_files(out)
+
+
+def clear_predictions(out: str, files: list[str]) -> None:
+    """Removes ``files`` (``<scene>/<token>.npz``) and the scene folders they leave empty."""
+    for path in files:
+        os.remove(path)
+    for folder in sorted({osp.dirname(p) for p in files}):
+        if not os.listdir(folder):
+            os.rmdir(folder)
 
 
 def _info_files(args: argparse.Namespace) -> list[tuple[str, str]]:
@@ -77,10 +123,12 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f'config file {args.config!r} does not exist')
     if args.checkpoint is not None and not osp.isfile(args.checkpoint):
         raise SystemExit(f'checkpoint file {args.checkpoint!r} does not exist')
+    check_frame_count(args.max_frames, '--max-frames')
+    stale = check_out_dir(args.out, args.overwrite)
     from mmengine.utils import ProgressBar
 
-    from lags.apis import LaGSInferencer, scene_frames
-    from lags.datasets.file_io import load_info_file
+    from lags.apis import FrameError, LaGSInferencer, scene_frames
+    from lags.apis.inferencer import load_data_list
     from lags.evaluation.functional.prediction_io import prediction_path, save_prediction
 
     writable = writable_layouts(save_prediction)
@@ -92,7 +140,10 @@ def main(argv: list[str] | None = None) -> dict:
     layout_kw = {} if writable == ('ours',) else dict(layout=args.layout)
     frames = []
     for info_file, root in _info_files(args):
-        frames += scene_frames(load_info_file(info_file)['data_list'], root)
+        try:
+            frames += scene_frames(load_data_list(info_file), root)
+        except (ValueError, FileNotFoundError) as exc:  # DataFileError is a ValueError
+            raise SystemExit(f'error: {exc}') from None
     if args.max_frames is not None:
         frames = frames[: args.max_frames]
     t0 = time.perf_counter()
@@ -101,6 +152,8 @@ def main(argv: list[str] | None = None) -> dict:
             args.config, args.checkpoint, device=args.device, cfg_options=args.cfg_options
         )
     build_s = time.perf_counter() - t0
+    # Only now, with every input checked and the model built: a refused run removes nothing.
+    clear_predictions(args.out, stale)
     if args.checkpoint is None:
         print('NOTE: no checkpoint: running the fresh weights of the config (outputs are not meaningful)')
     recorder = None
@@ -112,7 +165,13 @@ def main(argv: list[str] | None = None) -> dict:
     bar = ProgressBar(len(frames))
     for i, frame in enumerate(frames):
         start = time.perf_counter()
-        result = inferencer.step(frame, return_gaussians=recorder is not None)
+        try:
+            result = inferencer.step(frame, return_gaussians=recorder is not None)
+        except FrameError as exc:
+            raise SystemExit(
+                f'error: frame {i + 1}/{len(frames)} ({frame.get("scene")}/{frame.get("token")}) '
+                f'refused: {exc}'
+            ) from None
         total = time.perf_counter() - start
         save_prediction(
             prediction_path(args.out, result['scene'], result['token']),

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
-from _cli import add_inference_model_args, hide_gpus_for_cpu
+from _cli import add_inference_model_args, check_frame_count, exit_on_user_errors, hide_gpus_for_cpu
 
 #: Principal components shown as RGB.
 PCA_COMPONENTS = 3
@@ -147,10 +147,12 @@ def main(argv: list[str] | None = None) -> list[str]:
     hide_gpus_for_cpu(args.device)
     from lags.apis import LaGSInferencer, info_file_frames
 
+    check_frame_count(args.frames, '--frames')
     frames = info_file_frames(args.ann_file, args.data_root, args.frames)
-    inferencer = LaGSInferencer(
-        args.config, args.checkpoint, device=args.device, cfg_options=args.cfg_options
-    )
+    with exit_on_user_errors():
+        inferencer = LaGSInferencer(
+            args.config, args.checkpoint, device=args.device, cfg_options=args.cfg_options
+        )
     grid_range = tuple(inferencer.model.grid.range)
     written = []
     for frame in frames:

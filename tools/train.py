@@ -71,6 +71,12 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     apply_device_args(args)
     cfg = configure(load_config(args), args)
+    from lags.apis.config_checks import ConfigOverrideError, check_trains_something
+
+    try:
+        check_trains_something(cfg, args.config)
+    except ConfigOverrideError as exc:
+        raise SystemExit(f'error: {exc}') from None
     runner = build_runner(cfg)
     with exit_on_user_errors():
         runner.train()

@@ -34,7 +34,7 @@ from collections.abc import Mapping
 import numpy as np
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
-from _cli import add_inference_model_args, hide_gpus_for_cpu
+from _cli import add_inference_model_args, check_frame_count, exit_on_user_errors, hide_gpus_for_cpu
 from render_gaussians import pca_colours
 
 try:
@@ -240,10 +240,12 @@ def main(argv: list[str] | None = None) -> str:
     hide_gpus_for_cpu(args.device)
     from lags.apis import LaGSInferencer, info_file_frames
 
+    check_frame_count(args.frames, '--frames')
     frames = info_file_frames(args.ann_file, args.data_root, args.frames)
-    inferencer = LaGSInferencer(
-        args.config, args.checkpoint, device=args.device, cfg_options=args.cfg_options
-    )
+    with exit_on_user_errors():
+        inferencer = LaGSInferencer(
+            args.config, args.checkpoint, device=args.device, cfg_options=args.cfg_options
+        )
     recorder = RerunRecorder(args.out, inferencer)
     for frame in frames:
         recorder.log(frame, inferencer.step(frame, return_gaussians=True))

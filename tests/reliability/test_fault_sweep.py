@@ -1,11 +1,17 @@
-"""The fault sweep of issue 17 as a table: bad inputs as an operator meets them, one line each.
+"""The fault sweeps of issues 17 and 25 as a table: bad inputs as an operator meets them, one line each.
 
 Every case builds its bad input in ``tmp_path``, runs one operation on it and checks that it fails
 with the expected exception type and a message naming what is at fault (the file, key, dtype,
 shape or value). Cases covered before the sweep (missing / truncated prediction files, a deleted
 image, a typo in a config's module type, a truncated checkpoint) are kept here so they stay good.
 
-The whole module runs in a few seconds on CPU; keep new cases small (tiny grids, tiny tensors).
+Issue 25 adds the tool surfaces (converter, track_offline.py, infer.py, visualize_rerun.py,
+--cfg-options of train.py / test.py / the inferencer, online frames; makers and runners in
+``surfaces.py``, whose runners also check that a refused run wrote nothing) and, after the table,
+the same surfaces with valid inputs, which must run as before (same outputs, same ids).
+
+The whole module runs in about 15 s on CPU (the two whole-checkpoint cases build the paper R50 model
+to compare keys and shapes, ~2 s each); keep new cases small (tiny grids, tiny tensors).
 """
 
 # ruff: noqa: E501  (the table below keeps one case per line, however long)
@@ -26,7 +32,10 @@ import torch
 from mmengine.config import Config
 from mmengine.registry import init_default_scope
 
+from lags.apis import FrameError
+
 from ..evaluation import faults as ev
+from . import surfaces as sf
 
 init_default_scope('mmdet3d')
 
@@ -333,6 +342,41 @@ CASES = [
     Case('transposed prediction with X == Y and a marker', ev.transposed_prediction_with_marker, ev.load_pred_as('ours'), expects=(ValueError, 'pred.npz', "'YXZ'", "layout 'ours'")),
     Case('release-layout prediction read as ours', ev.release_prediction, ev.load_pred_as('ours'), expects=(ValueError, 'pred.npz', "layout 'ours'", '(2, 3, 3)', '(3, 3, 2)')),
     Case('our cube prediction read as the release layout', ev.cube_prediction_of_ours, ev.load_pred_as('official', (2, 2, 2)), expects=(ValueError, 'pred.npz', "'XYZ'", "layout 'official'")),
+    # --- issue 25: the converter (makers / runners: tests/reliability/surfaces.py; each runner checks nothing was written)
+    Case('NaN tensor in a released checkpoint (no --config)', sf.tiny_release(**{'img_backbone.conv1.weight': sf.nan_at((4, 3, 1, 1), (2, 1, 0, 0))}), sf.convert, expects=(SystemExit, 'release.ckpt', 'img_backbone.conv1.weight (4, 3, 1, 1): 1 NaN', 'NaN or inf')),
+    Case('inf tensor in a released checkpoint (--config)', sf.with_args(sf.tiny_release(**{'voxel_predictor.2.weight': torch.full((18, 4, 1, 1, 1), float('inf'))}), '--config', sf.PAPER_R50_S1), sf.convert, expects=(SystemExit, 'release.ckpt', 'voxel_predictor.2.weight', '0 NaN, 72 inf')),
+    Case('released checkpoint missing a key (no --config)', sf.full_release('missing'), sf.convert, expects=(SystemExit, 'lags-2s_r50_8xb1-12e_occ3d-nus-panoptic-stage1.py', 'missing', sf.VICTIM_OURS)),
+    Case('released checkpoint with a wrong-shaped tensor (no --config)', sf.full_release('shape'), sf.convert, expects=(SystemExit, 'lags-2s_r50_8xb1-12e_occ3d-nus-panoptic-stage1.py', 'shape mismatch', sf.VICTIM_OURS)),
+    Case('converter output path is a folder', sf.output_at(sf.tiny_release(**{'img_backbone.conv1.weight': sf.nan_at((4, 3, 1, 1), (0, 0, 0, 0))}), 'folder'), sf.convert, expects=(SystemExit, 'out_dir', 'is a folder')),
+    Case('converter output path under a file', sf.output_at(sf.tiny_release(), 'under_a_file'), sf.convert, expects=(SystemExit, 'a_file', 'is a file, not a folder')),
+    Case('converter --cfg-options without --config', sf.with_args(sf.tiny_release(), '--cfg-options', 'model.x=1'), sf.convert, expects=(SystemExit, '--cfg-options', 'without --config they would be ignored')),
+    # --- issue 25: tools/track_offline.py
+    Case('negative ids in a layout-ours prediction (track_offline)', sf.negative_ids, sf.track_offline, expects=(ValueError, 't0.npz', 'negative ids [-3]', "layout 'ours'", 'with 0')),
+    Case('prediction of the wrong grid in track_offline', sf.wrong_grid_prediction, sf.track_offline, expects=(ValueError, 't0.npz', "layout 'ours'", '(4, 3, 3)', '(4, 3, 2)')),
+    Case('garbage info file in track_offline', sf.track_split(info_bytes=b'not a pickle'), sf.track_offline, expects=(ValueError, 'infos_val.pkl', 'cannot be read')),
+    Case('info without frame_idx in track_offline', sf.info_without_frame_idx, sf.track_offline, expects=(KeyError, 'infos_val.pkl', 'info 0 (t0)', "['frame_idx']")),
+    Case('frame listed twice in track_offline', sf.frame_listed_twice, sf.track_offline, expects=(ValueError, 'infos_val.pkl', "frame 0 (token 't0') of scene 's' 2 times")),
+    # --- issue 25: tools/infer.py, tools/visualize_rerun.py
+    Case('infer.py into a folder holding an older run', sf.infer_args(out='used'), sf.infer, expects=(SystemExit, '--out', 'not empty', 'old_token.npz', '--overwrite')),
+    Case('infer.py --max-frames -1', sf.infer_args('--max-frames', '-1'), sf.infer, expects=(SystemExit, '--max-frames -1', 'positive number of frames', 'leave --max-frames out')),
+    Case('infer.py on an empty data_list', sf.infer_args(info='empty'), sf.infer, expects=(SystemExit, 'infos.pkl', 'empty data_list')),
+    Case('infer.py on a pickle without data_list', sf.infer_args(info='no_data_list'), sf.infer, expects=(SystemExit, 'infos.pkl', 'holds no data_list', "['infos', 'metainfo']")),
+    Case('visualize_rerun.py --frames -1', sf.rerun_args('--frames', '-1'), sf.visualize_rerun, expects=(SystemExit, '--frames -1', 'positive number of frames')),
+    Case('info_file_frames with limit -1', sf.info_file, sf.info_frames_with_limit(-1), expects=(ValueError, 'limit', '-1')),
+    # --- issue 25: config overrides and component arguments (train.py / test.py / the inferencer)
+    Case('--cfg-options key typo (load_fromm)', sf.train_args('load_fromm=x.pth'), sf.train, expects=(SystemExit, 'load_fromm', 'would be ignored', 'did you mean load_from')),
+    Case('--cfg-options of a consumed base variable (embed_dims)', sf.train_args('embed_dims=32'), sf.train, expects=(SystemExit, "'embed_dims' is a variable", 'change nothing', 'model.encoder.embed_dims')),
+    Case('--cfg-options nested key typo', sf.train_args('train_dataloader.dataset.data_rot=x'), sf.train, expects=(SystemExit, 'train_dataloader.dataset', "no argument 'data_rot'", 'did you mean data_root')),
+    Case('--cfg-options hook argument typo', sf.train_args('default_hooks.checkpoint.save_optimizr=False'), sf.train, expects=(SystemExit, 'default_hooks.checkpoint', 'CheckpointHook', "'save_optimizr'", 'save_optimizer')),
+    Case('hook argument typo in a config file', sf.train_args(config=sf.config_with_hook_typo), sf.train, expects=(SystemExit, 'my_config.py', 'CheckpointHook', "['save_optimizr']", 'save_optimizer')),
+    Case('train_cfg.max_epochs=0', sf.train_args('train_cfg.max_epochs=0'), sf.train, expects=(SystemExit, 'train_cfg.max_epochs=0', 'positive integer')),
+    Case('--cfg-options key typo in test.py', sf.testpy_args('load_fromm=x.pth'), sf.run_test, expects=(SystemExit, 'load_fromm', 'load_from')),
+    Case('cfg_options typo given to LaGSInferencer', sf.inferencer_with(**{'model.decoder.num_layerz': 1}), sf.build_inferencer, expects=(ValueError, 'model.decoder', "'num_layerz'", 'num_layers')),
+    # --- issue 25: online frames (LaGSInferencer.step's checks)
+    Case("new_sequence='False' (a string)", sf.online_frame(new_sequence='False'), sf.validate_online_frame, expects=(FrameError, "frame['new_sequence']", "'False'")),
+    Case('truncated JPEG in an online frame', sf.online_frame(sf.jpeg(keep=0.6)), sf.validate_online_frame, expects=(FrameError, 'CAM_FRONT.jpg', 'truncated JPEG')),
+    Case('JPEG with a truncated header in an online frame', sf.online_frame(sf.jpeg(keep=20)), sf.validate_online_frame, expects=(FrameError, 'CAM_FRONT.jpg', 'cannot be read as an image')),
+    Case('text file as an online camera image', sf.online_frame(text_file('CAM_FRONT.jpg')), sf.validate_online_frame, expects=(FrameError, 'CAM_FRONT.jpg', 'cannot be read as an image')),
 ]  # fmt: skip
 
 
@@ -352,3 +396,88 @@ def test_bad_input_gives_a_clear_error(case: Case, tmp_path: Path) -> None:
 def test_case_names_are_unique() -> None:
     names = [c.name for c in CASES]
     assert len(set(names)) == len(names), sorted(n for n in names if names.count(n) > 1)
+
+
+# ================================================================ valid inputs on the same surfaces
+# The refusals above must not change a run with valid inputs: same outputs, same ids.
+def test_valid_track_offline_run_keeps_ids_and_dtype(tmp_path: Path) -> None:
+    from lags.evaluation.functional import load_prediction, prediction_path
+
+    pred_dir, out_dir, ann = sf._track_split(tmp_path)
+    assert sf.track_offline((pred_dir, out_dir, ann)) == 2
+    for index, token in enumerate(('t0', 't1')):
+        sem, inst = load_prediction(prediction_path(out_dir, sf.SCENE, token), sf.GRID, layout='ours')
+        _, given = load_prediction(prediction_path(pred_dir, sf.SCENE, token), sf.GRID, layout='ours')
+        assert inst.dtype == given.dtype == np.int32  # the file's own type where the ids fit
+        # perframe: a fresh id per instance and frame (1, then 2); voxels without an instance stay 0
+        np.testing.assert_array_equal(inst, np.where(given > 0, index + 1, 0))
+
+
+def test_track_offline_widens_uint8_ids_instead_of_wrapping(tmp_path: Path) -> None:
+    """250 instances per frame in uint8 files: frame 1's fresh ids (251..500) must not wrap mod 256
+    onto frame 0's (the 'AQ 6.93 instead of 7.17' of issue 25)."""
+    from lags.evaluation.functional import load_prediction, prediction_path
+
+    grid = (25, 10, 2)
+    inst = np.zeros(grid, np.uint8)
+    inst[:, :, 0] = (np.arange(250).reshape(25, 10) + 1).astype(np.uint8)
+    frames = [dict(token=f't{i}', scene_token=sf.SCENE, frame_idx=i, ego2global=np.eye(4)) for i in range(2)]
+    preds = {f['token']: (np.full(grid, 4, np.uint8), inst) for f in frames}
+    pred_dir, out_dir, ann = sf._track_split(tmp_path, frames=frames, preds=preds)
+    meta = pickle.loads(ann.read_bytes())
+    meta['metainfo']['occ_range'] = [0, 0, 0, *grid]
+    ann.write_bytes(pickle.dumps(meta))
+    sf.track_offline((pred_dir, out_dir, ann))
+    ids = [
+        load_prediction(prediction_path(out_dir, sf.SCENE, t), grid, layout='ours')[1] for t in ('t0', 't1')
+    ]
+    assert ids[0].dtype == np.uint8 and ids[1].dtype == np.int64  # widened only where needed
+    assert sorted(np.unique(ids[0][ids[0] > 0])) == list(range(1, 251))
+    assert sorted(np.unique(ids[1][ids[1] > 0])) == list(range(251, 501))
+
+
+def test_valid_overrides_merge_as_mmengine_does() -> None:
+    from lags.apis.config_checks import merge_cfg_options
+
+    options = {
+        'load_from': 'x.pth',
+        'experiment_name': 'e',
+        'train_cfg.max_epochs': 1,
+        'train_cfg.val_begin': 2,
+        'param_scheduler.0.end': 1,
+        'model.decoder.num_layers': 1,
+        'train_dataloader.dataset.data_root': 'd/',
+        'default_hooks.checkpoint.max_keep_ckpts': 2,
+        'randomness.seed': 3,
+        'model.encoder.streams.fine.sampler.test_seed': 0,  # a plain dict the encoder completes
+    }
+    ours = merge_cfg_options(Config.fromfile(sf.SMOKE_S1), options, sf.SMOKE_S1)
+    theirs = Config.fromfile(sf.SMOKE_S1)
+    theirs.merge_from_dict(options)
+    assert ours.to_dict() == theirs.to_dict()
+
+
+def test_valid_online_frame_flags_and_jpeg_pass(tmp_path: Path) -> None:
+    from lags.apis.frames import sequence_flag
+
+    for value, flag in (
+        (None, False),
+        (True, True),
+        (False, False),
+        (np.bool_(True), True),
+        (0, False),
+        (1, True),
+    ):
+        assert sequence_flag({'new_sequence': value}) is flag
+    assert sequence_flag({}) is False
+    _, size = sf.validate_online_frame(sf.online_frame(new_sequence=True)(tmp_path))
+    assert size == (64, 64)
+
+
+def test_valid_release_converts_without_config_and_names_the_check(tmp_path: Path, capsys) -> None:
+    src, dst = sf.full_release('none')(tmp_path)
+    meta = sf.convert([src, dst])
+    assert meta['checked_config'] == sf.PAPER_R50_S1
+    assert f'keys and shapes fit the paper config {sf.PAPER_R50_S1}' in capsys.readouterr().out
+    saved = torch.load(dst, weights_only=False)
+    assert saved['meta']['checked_config'] == sf.PAPER_R50_S1 and saved['meta']['variant'] == sf.SMALLEST

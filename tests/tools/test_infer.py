@@ -121,3 +121,34 @@ def test_infer_official_layout_where_a_writer_exists(setup, tmp_path):
     sem, inst = load_prediction(prediction_path(tmp_path, ref['scene'], ref['token']), layout='official')
     np.testing.assert_array_equal(sem, ref['pano_sem'])
     np.testing.assert_array_equal(inst, ref['pano_inst'])
+
+
+def test_infer_overwrite_clears_the_older_run_and_gives_the_same_files(setup, tmp_path):
+    """A non-empty --out is refused (tests/reliability: the fault sweep); with --overwrite the older
+    run's prediction files go (a scene the new run does not write too) and the new files equal a run
+    into an empty folder."""
+    import os.path as osp
+
+    world, _, _ = setup
+    s1 = osp.join(osp.dirname(SMOKE_S2), 'lags-smoke_r18_1xb1-36e_synthetic-stage1.py')
+    args = [s1, '--ann-file', f'{world}/{VAL_INFOS}', '--max-frames', '2', *_opts()]
+    fresh, used = tmp_path / 'fresh', tmp_path / 'used'
+    torch.manual_seed(0)
+    tool('infer').main([*args, '--out', str(fresh)])
+    stale = used / 'old_scene' / 'old_token.npz'
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b'an older run')
+    (used / 'notes.txt').write_text('kept: not a prediction file')
+    with pytest.raises(SystemExit, match='not empty'):
+        tool('infer').main([*args, '--out', str(used)])
+    assert stale.exists()
+    torch.manual_seed(0)
+    tool('infer').main([*args, '--out', str(used), '--overwrite'])
+    assert not stale.parent.exists() and (used / 'notes.txt').exists()
+    written = sorted(p.relative_to(fresh) for p in fresh.rglob('*.npz'))
+    assert len(written) == 2 and written == sorted(p.relative_to(used) for p in used.rglob('*.npz'))
+    for rel in written:
+        a = load_prediction(fresh / rel, layout='ours')
+        b = load_prediction(used / rel, layout='ours')
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])

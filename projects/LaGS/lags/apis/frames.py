@@ -37,6 +37,12 @@ RIGID_TOL = 1e-3
 REQUIRED_KEYS = ('images', 'cam2img', 'cam2ego', 'lidar2ego', 'ego2global', 'timestamp')
 #: Number of colour channels of a camera image.
 IMAGE_CHANNELS = 3
+#: A JPEG ends with the end-of-image marker; a file cut short lacks it (decoders such as OpenCV then
+#: fill the missing rows grey with only a warning). Entropy-coded data cannot hold the marker bytes
+#: (0xFF is stuffed), so its presence near the end is a cheap completeness check.
+JPEG_END_MARKER = b'\xff\xd9'
+#: Bytes at the end of a JPEG searched for :data:`JPEG_END_MARKER` (encoders may pad after it).
+JPEG_TAIL_BYTES = 4096
 
 
 class FrameError(ValueError):
@@ -107,13 +113,51 @@ def _image(value: Any, name: str) -> np.ndarray | str:
     return img
 
 
-def _image_shape(img: np.ndarray | str) -> tuple[int, int]:
+def _image_shape(img: np.ndarray | str, name: str = 'image') -> tuple[int, int]:
+    """(H, W) of an image array or file; a file that is no readable image, or a JPEG cut short, is
+    a :class:`FrameError` naming it."""
     if isinstance(img, str):
         # The header is enough for the size; the pipeline decodes the pixels once.
-        with Image.open(img) as handle:
-            width, height = handle.size
+        try:
+            with Image.open(img) as handle:
+                width, height = handle.size
+                kind = handle.format
+        except Exception as exc:  # PIL raises UnidentifiedImageError, OSError, SyntaxError...
+            raise FrameError(
+                f'{name}: image file {img!r} cannot be read as an image ({type(exc).__name__}: {exc}); '
+                're-export or replace the file'
+            ) from exc
+        if kind == 'JPEG':
+            with open(img, 'rb') as file:
+                file.seek(max(0, osp.getsize(img) - JPEG_TAIL_BYTES))
+                tail = file.read()
+            if JPEG_END_MARKER not in tail:
+                raise FrameError(
+                    f'{name}: image file {img!r} is a truncated JPEG (no end-of-image marker in its last '
+                    f'{JPEG_TAIL_BYTES} bytes; {osp.getsize(img)} bytes in all): re-copy the file'
+                )
         return int(height), int(width)
     return int(img.shape[0]), int(img.shape[1])
+
+
+def sequence_flag(frame: Mapping) -> bool:
+    """``frame['new_sequence']`` as a bool (absent or None: False).
+
+    Raises:
+        FrameError: any other value than a bool (or numpy bool, 0 / 1): a string such as ``'False'``
+            would be true for Python.
+    """
+    value = frame.get('new_sequence')
+    if value is None:
+        return False
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)) and int(value) in (0, 1):
+        return bool(value)
+    raise FrameError(
+        f"frame['new_sequence'] must be True or False, got {value!r} ({type(value).__name__}); "
+        "a string such as 'False' would count as true"
+    )
 
 
 def validate_frame(
@@ -147,8 +191,10 @@ def validate_frame(
         ) from exc
     if not np.isfinite(timestamp):
         raise FrameError(f"frame['timestamp'] must be finite, got {timestamp}")
-    images = [_image(v, f'frame[images][{c}]') for c, v in zip(cams, _per_camera(frame, 'images', cams))]
-    shapes = [_image_shape(img) for img in images]
+    sequence_flag(frame)
+    names = [f'frame[images][{c}]' for c in cams]
+    images = [_image(v, n) for n, v in zip(names, _per_camera(frame, 'images', cams))]
+    shapes = [_image_shape(img, n) for n, img in zip(names, images)]
     want = tuple(image_size) if image_size is not None else shapes[0]
     for cam, shape in zip(cams, shapes):
         if shape != want:
