@@ -186,23 +186,21 @@ def load_gt(path: Path, mask_keys: Sequence[str]) -> tuple[np.ndarray, np.ndarra
     return arrays[GT_SEM_KEY], arrays[GT_INST_KEY], mask
 
 
-def checked_frames(
-    pred_dir: str | Path, ann_file: str | Path, scene_key: str = 'scene_token'
-) -> list[tuple[dict, Path]]:
-    """(info, prediction file) of every frame of ``ann_file``, in the info file's order.
-
-    Each info has a token, scene, integer ``frame_idx`` and ``occ_path``; no frame is listed twice
-    (:func:`check_unique_frames`) and every prediction file exists (also used by
-    ``tools/analysis/track_report.py``).
+def checked_infos(
+    ann_file: str | Path, scene_key: str = 'scene_token', required: tuple[str, ...] = ()
+) -> list[dict]:
+    """The infos of ``ann_file`` (:func:`load_infos`), each a dict with a token, scene, integer
+    ``frame_idx`` and the ``required`` keys, no frame listed twice (:func:`check_unique_frames`).
 
     Raises:
-        KeyError / InputFileError: as :func:`evaluate` (the info and file named).
-        PredictionFileError: prediction files are missing (counted, the first few named).
+        KeyError / InputFileError: an info lacks a key, is no dict or has a non-integer ``frame_idx``
+            (the info file and the info named).
     """
     infos = load_infos(ann_file)
-    frames = []
     for index, info in enumerate(infos):
-        missing = [k for k in ('token', scene_key, 'frame_idx', 'occ_path') if k not in info]
+        if not isinstance(info, dict):
+            raise InputFileError(f'{ann_file}: info {index} is a {type(info).__name__}, not a dict')
+        missing = [k for k in ('token', scene_key, 'frame_idx', *required) if k not in info]
         if missing:
             raise KeyError(f'{ann_file}: info {index} ({info.get("token", "no token")}) lacks {missing}')
         if not isinstance(info['frame_idx'], numbers.Integral) or isinstance(info['frame_idx'], bool):
@@ -210,10 +208,24 @@ def checked_frames(
                 f'{ann_file}: info {index} ({info["token"]}) has frame_idx {info["frame_idx"]!r}, '
                 'not an integer'
             )
-        frames.append((info, prediction_path(pred_dir, info[scene_key], info['token'])))
-    check_unique_frames(
-        [(info[scene_key], int(info['frame_idx']), info['token']) for info, _ in frames], ann_file
-    )
+    check_unique_frames([(i[scene_key], int(i['frame_idx']), i['token']) for i in infos], ann_file)
+    return infos
+
+
+def checked_frames(
+    pred_dir: str | Path, ann_file: str | Path, scene_key: str = 'scene_token'
+) -> list[tuple[dict, Path]]:
+    """(info, prediction file) of every frame of ``ann_file``, in the info file's order.
+
+    Each info passes :func:`checked_infos` with an ``occ_path``, and every prediction file exists
+    (also used by ``tools/analysis/track_report.py``).
+
+    Raises:
+        KeyError / InputFileError: as :func:`evaluate` (the info and file named).
+        PredictionFileError: prediction files are missing (counted, the first few named).
+    """
+    infos = checked_infos(ann_file, scene_key, required=('occ_path',))
+    frames = [(info, prediction_path(pred_dir, info[scene_key], info['token'])) for info in infos]
     absent = [path for _, path in frames if not path.is_file()]
     if absent:
         listed = ', '.join(str(p) for p in absent[:MAX_LISTED_MISSING])

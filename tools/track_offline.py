@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import ast
 import itertools
-import numbers
 import os.path as osp
 import sys
 from collections.abc import Sequence
@@ -32,7 +31,7 @@ import numpy as np
 from mmdet3d.registry import MODELS
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
-from eval_predictions import InputFileError, check_unique_frames, load_infos
+from eval_predictions import checked_infos
 
 from lags.evaluation.functional import PredictionFileError, load_prediction, prediction_path
 from lags.evaluation.functional.prediction_io import LAYOUTS, from_official_ids, save_prediction
@@ -68,25 +67,6 @@ def narrowest_lossless(ids: np.ndarray, dtype: np.dtype) -> np.ndarray:
     if ids.size == 0 or (int(ids.min()) >= info.min and int(ids.max()) <= info.max):
         return ids.astype(dtype)
     return ids
-
-
-def checked_infos(ann_file: str | Path, scene_key: str) -> list[dict]:
-    """The infos of ``ann_file`` (``eval_predictions.load_infos``), each with a token, scene and
-    integer ``frame_idx``, no frame twice (``eval_predictions.check_unique_frames``)."""
-    infos = load_infos(ann_file)
-    for index, info in enumerate(infos):
-        if not isinstance(info, dict):
-            raise InputFileError(f'{ann_file}: info {index} is a {type(info).__name__}, not a dict')
-        missing = [k for k in ('token', scene_key, 'frame_idx') if k not in info]
-        if missing:
-            raise KeyError(f'{ann_file}: info {index} ({info.get("token", "no token")}) lacks {missing}')
-        if not isinstance(info['frame_idx'], numbers.Integral) or isinstance(info['frame_idx'], bool):
-            raise InputFileError(
-                f'{ann_file}: info {index} ({info["token"]}) has frame_idx {info["frame_idx"]!r}, '
-                'not an integer'
-            )
-    check_unique_frames([(i[scene_key], int(i['frame_idx']), i['token']) for i in infos], ann_file)
-    return infos
 
 
 def frame_pose(info: dict, frame: str) -> np.ndarray:

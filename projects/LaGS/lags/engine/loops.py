@@ -30,9 +30,10 @@ MATMUL_PRECISIONS: tuple[str, ...] = ('highest', 'high', 'medium')
 
 
 class LaGSPrecisionMixin:
-    """The precision options shared by the loops (see the module doc).
+    """The precision options shared by the loops (see the module doc), and their ``run`` / ``run_iter``.
 
     Args:
+        runner, dataloader, evaluator: as mmengine's ``ValLoop`` / ``TestLoop``.
         autocast: ``'bf16'`` (the release's nuScenes evaluation), ``'fp16'`` or None (float32).
         float32_matmul_precision: ``torch.set_float32_matmul_precision`` for the loop's duration
             (restored afterwards; ``'high'``: TF32 on CUDA, the release's setting), None: unchanged.
@@ -40,11 +41,17 @@ class LaGSPrecisionMixin:
             runs in float32 (e.g. ``('cuda',)``: bf16 on GPUs, float32 on CPU).
     """
 
-    def _init_precision(
+    #: ``'val'`` or ``'test'``: names the hooks, the model's step and the loop's loss buffer.
+    stage: str
+
+    def __init__(
         self,
-        autocast: str | None,
-        float32_matmul_precision: str | None,
-        devices: Sequence[str],
+        runner,
+        dataloader,
+        evaluator,
+        autocast: str | None = None,
+        float32_matmul_precision: str | None = None,
+        devices: Sequence[str] = ('cuda', 'cpu'),
     ) -> None:
         if autocast is not None and autocast not in AUTOCAST_DTYPES:
             raise ValueError(
@@ -61,6 +68,8 @@ class LaGSPrecisionMixin:
         self.autocast = autocast
         self.float32_matmul_precision = float32_matmul_precision
         self.devices = tuple(devices)
+        # checked before the dataloader is built; fp16=False: the step's precision is ours alone
+        super().__init__(runner, dataloader, evaluator, fp16=False)
 
     def _device_type(self) -> str:
         model = self.runner.model
@@ -90,74 +99,35 @@ class LaGSPrecisionMixin:
         finally:
             torch.set_float32_matmul_precision(before)
 
-
-@LOOPS.register_module()
-class LaGSValLoop(LaGSPrecisionMixin, ValLoop):
-    """mmengine's ``ValLoop`` with the release's evaluation precision as an option.
-
-    Args:
-        runner, dataloader, evaluator: as ``ValLoop``.
-        autocast, float32_matmul_precision, devices: see :class:`LaGSPrecisionMixin` (defaults:
-            float32, torch's matmul precision untouched).
-    """
-
-    def __init__(
-        self,
-        runner,
-        dataloader,
-        evaluator,
-        autocast: str | None = None,
-        float32_matmul_precision: str | None = None,
-        devices: Sequence[str] = ('cuda', 'cpu'),
-    ) -> None:
-        self._init_precision(autocast, float32_matmul_precision, devices)  # fail before the dataloader
-        super().__init__(runner, dataloader, evaluator, fp16=False)
-
     def run(self) -> dict:
         with self.matmul_precision_context(self._device_type()):
             return super().run()
 
     @torch.no_grad()
     def run_iter(self, idx, data_batch: Sequence[dict]) -> None:
-        self.runner.call_hook('before_val_iter', batch_idx=idx, data_batch=data_batch)
+        """mmengine's ``run_iter`` with the step under :meth:`precision_context` (mmengine's own wraps
+        it in ``autocast(enabled=fp16)``, which would switch an outer autocast off)."""
+        stage, loss_attr = self.stage, f'{self.stage}_loss'
+        self.runner.call_hook(f'before_{stage}_iter', batch_idx=idx, data_batch=data_batch)
         with self.precision_context(self._device_type()):
-            outputs = self.runner.model.val_step(data_batch)
-        outputs, self.val_loss = _update_losses(outputs, self.val_loss)
+            outputs = getattr(self.runner.model, f'{stage}_step')(data_batch)
+        outputs, losses = _update_losses(outputs, getattr(self, loss_attr))
+        setattr(self, loss_attr, losses)
         self.evaluator.process(data_samples=outputs, data_batch=data_batch)
-        self.runner.call_hook('after_val_iter', batch_idx=idx, data_batch=data_batch, outputs=outputs)
+        self.runner.call_hook(f'after_{stage}_iter', batch_idx=idx, data_batch=data_batch, outputs=outputs)
+
+
+@LOOPS.register_module()
+class LaGSValLoop(LaGSPrecisionMixin, ValLoop):
+    """mmengine's ``ValLoop`` with the release's evaluation precision as an option (arguments:
+    :class:`LaGSPrecisionMixin`; defaults: float32, torch's matmul precision untouched)."""
+
+    stage = 'val'
 
 
 @LOOPS.register_module()
 class LaGSTestLoop(LaGSPrecisionMixin, TestLoop):
-    """mmengine's ``TestLoop`` with the release's evaluation precision as an option.
+    """mmengine's ``TestLoop`` with the release's evaluation precision as an option (arguments:
+    :class:`LaGSPrecisionMixin`; defaults: float32, torch's matmul precision untouched)."""
 
-    Args:
-        runner, dataloader, evaluator: as ``TestLoop``.
-        autocast, float32_matmul_precision, devices: see :class:`LaGSPrecisionMixin` (defaults:
-            float32, torch's matmul precision untouched).
-    """
-
-    def __init__(
-        self,
-        runner,
-        dataloader,
-        evaluator,
-        autocast: str | None = None,
-        float32_matmul_precision: str | None = None,
-        devices: Sequence[str] = ('cuda', 'cpu'),
-    ) -> None:
-        self._init_precision(autocast, float32_matmul_precision, devices)  # fail before the dataloader
-        super().__init__(runner, dataloader, evaluator, fp16=False)
-
-    def run(self) -> dict:
-        with self.matmul_precision_context(self._device_type()):
-            return super().run()
-
-    @torch.no_grad()
-    def run_iter(self, idx, data_batch: Sequence[dict]) -> None:
-        self.runner.call_hook('before_test_iter', batch_idx=idx, data_batch=data_batch)
-        with self.precision_context(self._device_type()):
-            outputs = self.runner.model.test_step(data_batch)
-        outputs, self.test_loss = _update_losses(outputs, self.test_loss)
-        self.evaluator.process(data_samples=outputs, data_batch=data_batch)
-        self.runner.call_hook('after_test_iter', batch_idx=idx, data_batch=data_batch, outputs=outputs)
+    stage = 'test'
