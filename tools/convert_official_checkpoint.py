@@ -32,7 +32,7 @@ sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 from mmengine.config import DictAction
 
 #: The paper configs, one per released variant (``backbone``, ``dataset``, ``stage`` of
-#: ``lags.models.official.checkpoint.OfficialVariant``): what a conversion without --config checks.
+#: ``lags.release.checkpoint.ReleasedVariant``): what a conversion without --config checks.
 PAPER_CONFIG_DIR = osp.join(osp.dirname(osp.dirname(osp.abspath(__file__))), 'configs', 'lags')
 PAPER_CONFIG_NAME = 'lags-2s_{backbone}_8xb1-12e_occ3d-{data}-panoptic-stage{stage}.py'
 DATASET_IN_CONFIG_NAME = {'nuscenes': 'nus', 'waymo': 'waymo'}
@@ -105,10 +105,10 @@ def check_finite(state: dict, source: str) -> None:
                 f'{key} {tuple(value.shape)}: {nan} NaN, {int((~torch.isfinite(value)).sum()) - nan} inf'
             )
     if bad:
-        from lags.models.official import OfficialKeyError
+        from lags.release import ReleasedKeyError
 
         listed = '; '.join(bad[:MAX_LISTED_TENSORS]) + (' ...' if len(bad) > MAX_LISTED_TENSORS else '')
-        raise OfficialKeyError(
+        raise ReleasedKeyError(
             f'{source}: {len(bad)} tensor(s) hold NaN or inf, which would propagate into every output '
             f'(e.g. every voxel predicted free): {listed}. Use another checkpoint (--raw takes the '
             'non-averaged weights, if those are finite)'
@@ -132,24 +132,24 @@ def check_output_path(dst: str) -> None:
 
 def convert(args: argparse.Namespace) -> dict:
     """Reads, converts and (with --config) checks; returns the output's meta. Writes only at the end."""
-    from lags.models.official.checkpoint import (
+    from lags.release.checkpoint import (
         check_dataset,
         check_fits_model,
-        convert_official_state,
+        convert_released_state,
         detect_variant,
-        read_official_checkpoint,
+        read_released_checkpoint,
         save_converted,
         sha256_of,
     )
 
-    state, extras = read_official_checkpoint(args.src, raw=args.raw)
+    state, extras = read_released_checkpoint(args.src, raw=args.raw)
     check_finite(state, args.src)
     variant = detect_variant(state, args.src)
     checked = args.config
     if args.config:
         model = build_model(args.config, args.cfg_options)
         check_dataset(variant, int(model.encoder.num_classes), args.config)
-    converted = convert_official_state(state, args.src)
+    converted = convert_released_state(state, args.src)
     if args.config:
         check_fits_model(converted, model, args.src)
         model.load_state_dict(converted, strict=True)
@@ -186,11 +186,11 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(
             'error: --cfg-options change the --config model; without --config they would be ignored'
         )
-    from lags.models.official import OfficialKeyError
+    from lags.release import ReleasedKeyError
 
     try:
         meta = convert(args)
-    except (OfficialKeyError, FileNotFoundError) as err:
+    except (ReleasedKeyError, FileNotFoundError) as err:
         raise SystemExit(f'error: {err}') from None
     if args.config:
         checked = f', loads strictly into {args.config}'

@@ -40,24 +40,18 @@ model = dict(
     encoder=dict(
         streams=dict(
             fine=dict(
-                level=0,
                 in_channels=16,
                 num_points=1024,
                 scale_range=(0.1, 1.0),
                 layer=dict(
-                    type='LaGSFineStreamLayer',
-                    num_heads=4,
-                    window=128,
-                    ffn_channels=128,
-                    sca_cfg=dict(num_heads=4, num_points=4),
+                    num_heads=4, window=128, ffn_channels=128, sca_cfg=dict(num_heads=4, num_points=4)
                 ),
             ),
             coarse=dict(
-                level=2,
                 in_channels=48,
                 num_points=64,
                 scale_range=(0.6, 2.0),
-                layer=dict(type='LaGSCoarseStreamLayer', num_heads=4, ffn_channels=128, num_cams=6),
+                layer=dict(num_heads=4, ffn_channels=128),
             ),
         ),
         num_layers=2,
@@ -95,5 +89,3 @@ param_scheduler = [
 ]
 train_cfg = dict(max_epochs=max_epochs, val_interval=max_epochs)
 default_hooks = dict(logger=dict(interval=10), checkpoint=dict(interval=max_epochs))
-val_evaluator = dict(type='Occ4DPanopticMetric', regions=('visible',))
-test_evaluator = dict(type='Occ4DPanopticMetric', regions=('visible', 'occupied'))

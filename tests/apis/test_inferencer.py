@@ -53,6 +53,9 @@ def test_online_steps_equal_offline_predict(online, offline, frames):
         assert got['sequence_start'] == sample.metainfo['sequence_start']
         np.testing.assert_array_equal(got['pano_sem'], sample.pred_pano_sem.numpy())
         np.testing.assert_array_equal(got['pano_inst'], sample.pred_pano_inst.numpy())
+        # the track table is predict's pred_track_instances (the runtime tracker's reported tracks)
+        np.testing.assert_array_equal(got['tracks']['id'], sample.pred_track_instances.ids.numpy())
+        np.testing.assert_array_equal(got['tracks']['score'], sample.pred_track_instances.scores.numpy())
     # ids carry over within a scene (tracking really ran), new ones continue the count, and they
     # restart with the next scene
     first, second = set(online[0]['tracks']['id'].tolist()), set(online[1]['tracks']['id'].tolist())
@@ -356,19 +359,21 @@ def test_association_baselines_are_served_as_tools_test_runs_them(method, world,
     cfg.update(data_root=world + '/', ann_file=VAL_INFOS)
     dataset = DATASETS.build(cfg)
     model = stepper.model
-    state = copy.deepcopy(dict(vars(model.runtime_tracker)))
+    state = model.runtime_tracker.get_state()
     outside = torch.get_rng_state()
     torch.manual_seed(0)
     with torch.no_grad():
         offline = [model.test_step(pseudo_collate([dataset[i]]))[0] for i in range(len(dataset))]
     torch.set_rng_state(outside)
-    vars(model.runtime_tracker).update(state)
+    model.runtime_tracker.set_state(state)
     assert len(online) == len(offline) == 2 * N
     for got, sample in zip(online, offline):
         np.testing.assert_array_equal(got['pano_inst'], sample.pred_pano_inst.numpy())
         np.testing.assert_array_equal(got['pano_sem'], sample.pred_pano_sem.numpy())
         present = np.unique(got['pano_inst'][got['pano_inst'] > 0])
         np.testing.assert_array_equal(np.sort(got['tracks']['id']), present)
+        # predict wrote the same tracks into the data sample (the inferencer reads them there)
+        np.testing.assert_array_equal(sample.pred_track_instances.ids.numpy(), got['tracks']['id'])
         tracks = got['tracks']
         assert len(tracks['label']) == len(tracks['score']) == len(tracks['box']) == len(tracks['id'])
     assert any(len(got['tracks']['id']) for got in online), 'no instance at all: the test would be vacuous'

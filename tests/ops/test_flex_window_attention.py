@@ -1,4 +1,4 @@
-"""lags.ops.flex_window_attention: the flex_attention (block mask) path of the sliding-window attention.
+"""lags.ops.window_attention.flex: the flex_attention (block mask) path of the sliding-window attention.
 
 The block-mask construction and the eager result run on CPU; the compiled kernel needs CUDA.
 """
@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from lags.ops import sliding_window_attention
-from lags.ops.flex_window_attention import band_mask_mod, flex_window_attention, window_block_mask
+from lags.ops.window_attention import band_mask_mod, flex_window_attention, window_block_mask
 from tests.conftest import device_params
 
 

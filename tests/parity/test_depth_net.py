@@ -7,8 +7,8 @@ import torch
 from mmdet3d.registry import MODELS
 
 import lags  # noqa: F401  (registration)
-from lags.models.official.depth_net import convert_depth_net
 from lags.models.view_transformers import depth_camera_params
+from lags.release.depth_net import convert_depth_net
 from tests.parity.official import EXPERIMENTS, Fixture, block_param_count, load_manifest, official_state
 
 STAGE = 'depth_net'

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from lags.models.encoders import GaussianDecodingHead, GaussianQueryProjection
-from lags.models.official.common import OfficialKeyError
-from lags.models.official.gaussian_heads import convert_gaussian_head, convert_query_projection
+from lags.release.common import ReleasedKeyError
+from lags.release.gaussian_heads import convert_gaussian_head, convert_query_projection
 from lags.structures import GridSpec
 from tests.parity.official import (
     EXPERIMENTS,
@@ -205,9 +205,9 @@ def test_released_block_totals():
 
 def test_converters_reject_unknown_keys():
     state = {'0.weight': torch.zeros(2, 2), '1.weight': torch.zeros(2)}
-    with pytest.raises(OfficialKeyError, match='gaussian_pyramid_projs'):
+    with pytest.raises(ReleasedKeyError, match='gaussian_pyramid_projs'):
         convert_query_projection(state)
-    with pytest.raises(OfficialKeyError, match='reg_decoder_gauss'):
+    with pytest.raises(ReleasedKeyError, match='reg_decoder_gauss'):
         convert_gaussian_head({'0.bias': torch.zeros(2)}, {'0.running_mean': torch.zeros(2)}, {})
-    with pytest.raises(OfficialKeyError, match='emb_decoder_gauss'):
+    with pytest.raises(ReleasedKeyError, match='emb_decoder_gauss'):
         convert_gaussian_head({'0.bias': torch.zeros(2)}, {'0.bias': torch.zeros(2)}, {})

@@ -16,8 +16,8 @@ import torch.nn.functional as F
 from mmdet3d.registry import MODELS
 
 import lags  # noqa: F401  (registration)
-from lags.models.official import OfficialKeyError
-from lags.models.official.image import convert_img_backbone, convert_img_neck
+from lags.release import ReleasedKeyError
+from lags.release.image import convert_img_backbone, convert_img_neck
 from tests.parity import official
 from tests.parity.official import EXPERIMENTS, block_param_count, official_state
 
@@ -123,11 +123,11 @@ def test_v99_mapping_names():
 
 
 def test_unknown_keys_are_rejected():
-    with pytest.raises(OfficialKeyError, match='fc.weight'):
+    with pytest.raises(ReleasedKeyError, match='fc.weight'):
         convert_img_backbone({'fc.weight': torch.zeros(1)}, backbone='r50')
-    with pytest.raises(OfficialKeyError, match='conv_reduce'):
+    with pytest.raises(ReleasedKeyError, match='conv_reduce'):
         convert_img_backbone({'stages.0.blocks.0.conv_reduce.conv.weight': torch.zeros(1)}, backbone='v99')
-    with pytest.raises(OfficialKeyError, match='top_layer'):
+    with pytest.raises(ReleasedKeyError, match='top_layer'):
         convert_img_neck({'top_layer.weight': torch.zeros(1)})
     with pytest.raises(ValueError, match='unknown'):
         convert_img_backbone({}, backbone='r101')

@@ -16,12 +16,12 @@ import pytest
 import torch
 from mmengine.config import Config
 
-from lags.models.official import OfficialKeyError
-from lags.models.official.checkpoint import (
+from lags.release import ReleasedKeyError
+from lags.release.checkpoint import (
     check_fits_model,
-    convert_official_state,
+    convert_released_state,
     detect_variant,
-    read_official_checkpoint,
+    read_released_checkpoint,
 )
 from tests.apis.world import tool
 from tests.conftest import REPO_ROOT
@@ -95,7 +95,7 @@ def test_a_synthesised_checkpoint_converts_and_loads_strictly(name):
     state = synthesise(manifest)
     variant = detect_variant(state)
     assert variant.name == name
-    converted = convert_official_state(state)
+    converted = convert_released_state(state)
     # every value lands somewhere: element count and sum are preserved
     assert sum(v.numel() for v in converted.values()) == sum(v.numel() for v in state.values())
     total_in = math.fsum(float(v.double().sum()) for v in state.values())
@@ -116,7 +116,7 @@ def test_every_official_value_lands_in_exactly_one_of_ours():
         n = math.prod(entry['shape'])
         state[entry['name']] = torch.arange(start, start + n, dtype=torch.float64).view(entry['shape'])
         start += n
-    converted = convert_official_state(state)
+    converted = convert_released_state(state)
     values = torch.cat([v.reshape(-1) for v in converted.values()]).sort().values
     assert torch.equal(values, torch.arange(start, dtype=torch.float64))
 
@@ -125,7 +125,7 @@ def test_packed_qkv_is_split_in_order():
     """A packed in_proj lands either whole (our layer keeps nn.MultiheadAttention's packing) or as
     q, k and v, its row blocks in that order."""
     state = synthesise(load_manifest('lags_2s-v99-nusc-f3'))
-    converted = convert_official_state(state)
+    converted = convert_released_state(state)
     packed = [k for k in state if k.endswith('in_proj_weight')]
     assert packed
     split = 0
@@ -238,8 +238,8 @@ def test_key_refusals_name_the_keys(kind):
         state[victim] = torch.zeros(7, 256, 1, 1)
         match = 'shape mismatch'
     model = _meta_model(SMALLEST)
-    with pytest.raises(OfficialKeyError, match=match) as err:
-        check_fits_model(convert_official_state(state), model)
+    with pytest.raises(ReleasedKeyError, match=match) as err:
+        check_fits_model(convert_released_state(state), model)
     if kind != 'unexpected':
         assert 'depth_head.' in str(err.value)
 
@@ -250,7 +250,18 @@ def test_reader_takes_the_ema_weights_by_default_and_the_raw_ones_on_request(tmp
     ckpt['current_model_state'] = {'voxel_predictor.2.weight': torch.zeros(18, 64, 1, 1, 1)}
     path = tmp_path / 'r.ckpt'
     torch.save(ckpt, path)
-    state, extras = read_official_checkpoint(str(path))
+    state, extras = read_released_checkpoint(str(path))
     assert float(state['voxel_predictor.2.weight'].sum()) == 18 * 64 and extras['epoch'] == 11
-    raw, _ = read_official_checkpoint(str(path), raw=True)
+    raw, _ = read_released_checkpoint(str(path), raw=True)
     assert float(raw['voxel_predictor.2.weight'].sum()) == 0
+
+
+def test_blocks_reference_their_adapters():
+    """The block table holds the adapter functions themselves (no names resolved at run time), and no
+    released prefix is owned by two blocks."""
+    from lags.release import adapters
+    from lags.release.checkpoint import BLOCKS
+
+    assert all(callable(b.convert) and b.convert.__module__ == adapters.__name__ for b in BLOCKS)
+    prefixes = [p for b in BLOCKS for p in b.released]
+    assert len(prefixes) == len(set(prefixes)), prefixes

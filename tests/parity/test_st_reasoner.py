@@ -8,10 +8,10 @@ import torch
 from mmdet3d.registry import MODELS
 
 import lags  # noqa: F401  (registration)
-from lags.models.official import OfficialKeyError
-from lags.models.official.st_reasoner import convert_st_reasoner
-from lags.models.trackers import LaGSTrackInstances, released_code_to_boxes
-from lags.structures import GridSpec
+from lags.models.task_modules import released_code_to_boxes
+from lags.release import ReleasedKeyError
+from lags.release.st_reasoner import convert_st_reasoner
+from lags.structures import GridSpec, LaGSTrackInstances
 from tests.parity.official import EXPERIMENTS, Fixture, block_param_count, load_manifest, official_state
 
 STAGE = 'st_reasoner'
@@ -175,7 +175,7 @@ def test_converter_rejects_unknown_and_maps_every_key():
     state = official_state(fixture.prefixes, seed=fixture.seed)
     model = MODELS.build(_reasoner_cfg(fixture))
     assert set(convert_st_reasoner(state, prefix='')) == set(model.state_dict())
-    with pytest.raises(OfficialKeyError, match='track_cls.9.weight'):
+    with pytest.raises(ReleasedKeyError, match='track_cls.9.weight'):
         convert_st_reasoner({**state, 'track_cls.9.weight': torch.zeros(1)})
 
 

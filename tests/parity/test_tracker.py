@@ -20,13 +20,9 @@ import pytest
 import torch
 
 import lags  # noqa: F401  (registration)
-from lags.models.trackers import (
-    LaGSRuntimeTracker,
-    LaGSTrackFrame,
-    LaGSTrackInstances,
-    released_code_to_boxes,
-)
-from lags.structures import GridSpec
+from lags.models.task_modules import released_code_to_boxes
+from lags.models.trackers import LaGSRuntimeTracker, LaGSTrackFrame
+from lags.structures import GridSpec, LaGSTrackInstances
 from tests.parity.official import Fixture, _close
 
 STAGE = 'tracker'

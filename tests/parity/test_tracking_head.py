@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from lags.models.decoders import LaGSDualStreamTrackingHead
-from lags.models.official.tracking_head import TOP_LEVEL_PREFIXES, convert_tracking_head
+from lags.release.tracking_head import TOP_LEVEL_PREFIXES, convert_tracking_head
 from tests.parity.official import EXPERIMENTS, Fixture, block_param_count, load_manifest, official_state
 
 STAGE = 'tracking_head'
@@ -119,9 +119,9 @@ def test_tracking_head_parity_float32() -> None:
 
 
 def test_convert_rejects_unknown_key() -> None:
-    from lags.models.official import OfficialKeyError
+    from lags.release import ReleasedKeyError
 
-    with pytest.raises(OfficialKeyError, match='no_such_key'):
+    with pytest.raises(ReleasedKeyError, match='no_such_key'):
         convert_tracking_head({'no_such_key.weight': torch.zeros(1)}, {})
 
 
@@ -133,7 +133,10 @@ def test_tracking_head_param_count(experiment: str) -> None:
     cfg = dict(num_instance_classes=10, num_semantic_classes=18) if dataset == 'nus' else {}
     if dataset == 'waymo':
         cfg = dict(num_instance_classes=3, num_semantic_classes=16)
-    head = LaGSDualStreamTrackingHead(learned_query_feats=learned, **cfg)
+    # Any box range: the parameter count does not depend on it.
+    head = LaGSDualStreamTrackingHead(
+        pc_range=(-1.0, -1.0, -1.0, 1.0, 1.0, 1.0), learned_query_feats=learned, **cfg
+    )
     expected = block_param_count(manifest, 'tracking_head.') + sum(
         block_param_count(manifest, p) for p in TOP_LEVEL_PREFIXES
     )

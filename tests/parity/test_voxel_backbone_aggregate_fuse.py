@@ -11,8 +11,8 @@ import pytest
 import torch
 from mmdet3d.registry import MODELS
 
-from lags.models.official.common import OfficialKeyError
-from lags.models.official.voxel_cnn import convert_voxel_backbone, convert_voxel_merge
+from lags.release.common import ReleasedKeyError
+from lags.release.voxel_cnn import convert_voxel_backbone, convert_voxel_merge
 from tests.parity.official import (
     EXPERIMENTS,
     Fixture,
@@ -151,11 +151,11 @@ def test_converter_names_unknown_keys():
     manifest = load_manifest()
     state = official_state(['voxel_backbone.'], seed='A', manifest=manifest)
     state['layers.0.0.extra.weight'] = torch.zeros(1)
-    with pytest.raises(OfficialKeyError, match='layers.0.0.extra.weight'):
+    with pytest.raises(ReleasedKeyError, match='layers.0.0.extra.weight'):
         convert_voxel_backbone(state)
     fuse = official_state(['voxel_fuse.'], seed='A', manifest=manifest)
     fuse['2.weight'] = torch.zeros(1)
-    with pytest.raises(OfficialKeyError, match='voxel_fuse'):
+    with pytest.raises(ReleasedKeyError, match='voxel_fuse'):
         convert_voxel_merge(
             official_state(['voxel_aggregate.'], seed='A', manifest=manifest),
             fuse,

@@ -10,8 +10,8 @@ import torch
 from mmdet3d.registry import MODELS
 
 from lags.models.layers import LaGSHierarchicalGaussianTransformer
-from lags.models.official.common import OfficialKeyError
-from lags.models.official.voxel_transformer import convert_voxel_transformer
+from lags.release.common import ReleasedKeyError
+from lags.release.voxel_transformer import convert_voxel_transformer
 from tests.parity.official import EXPERIMENTS, Fixture, block_param_count, load_manifest, official_state
 
 STAGE = 'voxel_transformer'
@@ -146,7 +146,7 @@ def test_param_count_and_strict_load(experiment) -> None:
 
 
 def test_unknown_key_is_named() -> None:
-    with pytest.raises(OfficialKeyError, match='transformer.layers.0.operations.9.op.foo'):
+    with pytest.raises(ReleasedKeyError, match='transformer.layers.0.operations.9.op.foo'):
         convert_voxel_transformer({'transformer.layers.0.operations.9.op.foo': torch.zeros(1)})
 
 
@@ -208,7 +208,7 @@ def test_whole_encoder_param_count(experiment) -> None:
 
 @pytest.mark.parametrize('experiment', sorted(EXPERIMENTS))
 def test_whole_encoder_converts_and_loads_strictly(experiment) -> None:
-    from lags.models.official.voxel_transformer import convert_encoder
+    from lags.release.voxel_transformer import convert_encoder
 
     manifest = load_manifest(experiment)
     backbone, dataset, _ = EXPERIMENTS[experiment]

@@ -40,9 +40,9 @@ def count_parameters(cfg: Config) -> dict[str, int]:
 
 
 def compare_with_manifest(cfg: Config, manifest: dict) -> list[dict]:
-    """One row per block of :data:`lags.models.official.checkpoint.PARAMETER_ROWS` (and a total): the
+    """One row per block of :data:`lags.release.checkpoint.PARAMETER_ROWS` (and a total): the
     official key prefixes with their parameter count and our module path with its count."""
-    from lags.models.official.checkpoint import PARAMETER_ROWS, REFINER_PREFIX
+    from lags.release.checkpoint import PARAMETER_ROWS, REFINER_PREFIX
 
     model = build_model(cfg)
     ours = {name: p.numel() for name, p in model.named_parameters()}

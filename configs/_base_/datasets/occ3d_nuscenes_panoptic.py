@@ -92,27 +92,9 @@ test_pipeline = [
 # release, it keeps the random scale / crop of stage 1 (0.47-0.625, bottom-aligned) but neither flips
 # nor rotates; the labels are filtered as in stage 1. One draw per clip: shared by all cameras, and by
 # all frames through the clip's `aug_seed` (`clip_shared_aug`).
-clip_image_aug = dict(
-    type='LaGSImageAug',
-    final_size=image_size,
-    resize_range=train_image_aug['resize_range'],
-    h_offset_range=train_image_aug['h_offset_range'],
-    flip_prob=0.0,
-    rotate_range=(0.0, 0.0),
-    share_across_cameras=('crop', 'flip'),
-    **release_image_geometry,
-)
-clip_train_pipeline = [
-    load_points,
-    load_images,
-    clip_image_aug,
-    depth_targets,
-    load_occ_gt,
-    to_grid_frame,
-    build_instance_labels,
-    drop_invisible_instances,
-    pack_inputs,
-]
+clip_image_aug = dict(train_image_aug, flip_prob=0.0, rotate_range=(0.0, 0.0))
+# the training pipeline with the clip's augmentation in place of the per-sample one
+clip_train_pipeline = [clip_image_aug if step is train_image_aug else step for step in train_pipeline]
 clip_train_dataset = dict(num_frames=3, clip_shared_aug=True, pipeline=clip_train_pipeline)
 
 train_dataloader = dict(
@@ -149,3 +131,7 @@ val_dataloader = dict(
     ),
 )
 test_dataloader = val_dataloader
+
+# Validation scores the camera-visible voxels, testing also the occupied ones.
+val_evaluator = dict(type='Occ4DPanopticMetric', regions=('visible',))
+test_evaluator = dict(type='Occ4DPanopticMetric', regions=('visible', 'occupied'))

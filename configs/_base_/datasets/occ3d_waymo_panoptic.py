@@ -71,26 +71,8 @@ test_pipeline = [
 ]
 # Stage 2: the stage-1 random scale / crop without flip and rotation, one draw per clip, labels
 # filtered (see nuScenes).
-clip_image_aug = dict(
-    type='LaGSImageAug',
-    final_size=image_size,
-    resize_range=train_image_aug['resize_range'],
-    h_offset_range=train_image_aug['h_offset_range'],
-    flip_prob=0.0,
-    rotate_range=(0.0, 0.0),
-    share_across_cameras=('crop', 'flip'),
-    **release_image_geometry,
-)
-clip_train_pipeline = [
-    load_points,
-    load_images,
-    clip_image_aug,
-    _shared_depth,
-    load_occ_gt,
-    to_grid_frame,
-    _shared_drop,
-    _shared_pack,
-]
+clip_image_aug = dict(train_image_aug, flip_prob=0.0, rotate_range=(0.0, 0.0))
+clip_train_pipeline = [clip_image_aug if step is train_image_aug else step for step in train_pipeline]
 clip_train_dataset = dict(num_frames=3, clip_shared_aug=True, pipeline=clip_train_pipeline)
 train_dataloader = dict(
     dataset=dict(

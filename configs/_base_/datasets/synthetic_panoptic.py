@@ -10,14 +10,7 @@ grid_shape = (40, 40, 8)
 image_size = (64, 112)
 depth_range = (0.5, 45.0)
 backend_args = None
-camera_names = [
-    'CAM_FRONT',
-    'CAM_FRONT_RIGHT',
-    'CAM_FRONT_LEFT',
-    'CAM_BACK',
-    'CAM_BACK_LEFT',
-    'CAM_BACK_RIGHT',
-]
+camera_names = {{_base_.camera_names}}  # the nuScenes rig
 
 # The synthetic world's labels live in the LiDAR frame.
 grid_frame = 'lidar'

@@ -33,7 +33,6 @@ lags_refiner = dict(
     num_future_layers=2,
     num_reg_fcs=2,
     dropout=0.1,
-    pc_range=[-51.2, -51.2, -1.0, 51.2, 51.2, 5.4],
     enabled=True,  # False: the refiner ablation
 )
 # PF-Track's memory-bank (class + box) and trajectory losses; thing classes come from the decoder.

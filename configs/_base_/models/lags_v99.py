@@ -2,116 +2,47 @@
 # checkpoints), block for block, so that tools/convert_official_checkpoint.py's output loads strictly
 # (docs/parity.md: every block, its official key prefix and the released-vs-paper-text options).
 # Every stage is a registered module; swap one by editing its dict (e.g. `encoder` -> COTREncoder).
-# `model.grid` is the one description of the voxel grid: the detector hands it to every stage.
-# ./lags_compact.py keeps this package's compact blocks (the CPU smoke model's base).
-grid_range = [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4]
-voxel_size = [0.4, 0.4, 0.4]
-embed_dims = 256
-num_cams = 6
-num_occ_classes = 18  # 0 others ... 16 vegetation, 17 free
-free_label = 17
-# Instance logit k is Occ3D class thing_classes[k]: the release orders its instance logits (and the
-# ST-Refiner's) as its detection classes car, truck, bus, trailer, motorcycle, bicycle, pedestrian,
-# construction_vehicle, traffic_cone, barrier (config/experiment/lags/data/nuscenes-occupancy.yaml).
-thing_classes = (4, 10, 3, 9, 6, 2, 7, 5, 8, 1)
-stuff_classes = (0, 11, 12, 13, 14, 15, 16)
-# Released: the semantic queries classify over every class (things as regions, and free).
-semantic_classes = tuple(range(num_occ_classes))
-# The released box / position normalisation ranges (pc_range of the boxes, refiner and decoder).
+# The delta of ./lags_common.py (grid, classes, preprocessor, stage sizes, losses, merge) that makes
+# its blocks the released ones; ./lags_compact.py is the other delta (the CPU smoke model's base).
+_base_ = ['./lags_common.py']
+
+embed_dims = {{_base_.embed_dims}}
+num_occ_classes = {{_base_.num_occ_classes}}
+# The released box / position normalisation range (model.box_range: injected into the decoder's
+# released head and the ST-Refiner as their pc_range).
 box_range = [-51.2, -51.2, -1.0, 51.2, 51.2, 5.4]
 
-# Loss and matching-cost building blocks of the decoder criterion (the weights are set below).
-_focal_loss = dict(type='mmdet.FocalLoss', use_sigmoid=True, gamma=2.0, alpha=0.25)
-_mask_bce_loss = dict(type='mmdet.CrossEntropyLoss', use_sigmoid=True)
-_dice_loss = dict(type='mmdet.DiceLoss', use_sigmoid=True, activate=True, naive_dice=True, eps=1.0)
 # Released matching: dice cost eps 1e-3 (the release's InstanceMaskDiceCost default), over every
 # visible voxel (num_match_points=None).
 _dice_cost_eps = 1e-3
+_focal_cost = dict(type='mmdet.FocalLossCost', alpha=0.25, gamma=2.0, weight=2.0)
 _inst_mask_match_costs = [  # mask BCE 1 + dice 1
     dict(type='mmdet.CrossEntropyLossCost', use_sigmoid=True, weight=1.0),
     dict(type='mmdet.DiceCost', pred_act=True, eps=_dice_cost_eps, naive_dice=True, weight=1.0),
 ]
 _sem_match_costs = [  # released semantic matcher: focal class 2 + mask BCE 5 + dice 5
-    dict(type='mmdet.FocalLossCost', alpha=0.25, gamma=2.0, weight=2.0),
+    _focal_cost,
     dict(type='mmdet.CrossEntropyLossCost', use_sigmoid=True, weight=5.0),
     dict(type='mmdet.DiceCost', pred_act=True, eps=_dice_cost_eps, naive_dice=True, weight=5.0),
 ]
 # Released Gaussian heads: 2-hidden-layer MLPs (class with LayerNorm, geometry without, feature with).
 _gaussian_head = dict(decoder='mlp', num_hidden_layers=2)
+# The released stream input: a query projection and the Gaussian heads.
+_released_stream = dict(query_proj=dict(), head=_gaussian_head)
 
 model = dict(
-    type='LaGS',
-    # 'lidar': grid, labels and GT boxes in the LiDAR frame; the Occ3D-nuScenes configs use 'ego'
-    # (it must equal the pipeline's LaGSGridFrame frame; the model checks it on every sample).
-    grid=dict(range=grid_range, voxel_size=voxel_size, frame='lidar'),
-    # Released: the network sees B, G, R (the loader's mmcv order, not flipped), normalised with the
-    # B, G, R mean / std, padded to a multiple of 32 with 0 after normalisation (docs/frontend.md).
-    data_preprocessor=dict(
-        type='Det3DDataPreprocessor',
-        mean=[103.53, 116.28, 123.675],
-        std=[57.375, 57.12, 58.395],
-        bgr_to_rgb=False,
-        pad_size_divisor=32,
-    ),
-    # Stage 1: VoVNetV2-99 (eSE); stages 4-5 fused by the released FPN into one 256-channel level.
-    img_backbone=dict(type='VoVNetV2', depth=99, out_indices=(2, 3), frozen_stages=-1, norm_eval=True),
-    img_neck=dict(type='LaGSFPN', in_channels=[768, 1024], out_channels=embed_dims, num_outs=1),
-    lss_level=0,
-    # Stages 2-3: camera-aware depth net (92 bins over [1, 45] m) + LSS lifting into 200 x 200 x 16.
-    view_transformer=dict(
-        type='LSSViewTransformer',
-        in_channels=embed_dims,
-        depth_head=dict(type='CameraAwareDepthNet', mid_channels=256, context_channels=256),
-        loss_depth=dict(type='LaGSDepthLoss', loss_weight=1.0),
-        num_bins=92,
-        depth_min=1.0,
-        depth_max=45.0,
-        downsample=16,
-        # the released lifting: rays through each feature cell's top-left corner, points at the bin
-        # starts, voxel index by truncation toward zero (docs/frontend.md, 'Geometry')
-        cell_anchor='corner',
-        bin_anchor='start',
-        voxel_rounding='trunc',
-    ),
-    # Stage 4: 3D ResNet pyramid V0 (32, 200, 200, 16), V1 (64, 100, 100, 8), V2 (96, 50, 50, 4); the
-    # first block of every stage has a 3x3x3 conv + BN shortcut (released).
-    voxel_backbone=dict(
-        type='VoxelFPN',
-        in_channels=256,
-        num_blocks=(1, 2, 4),
-        channels=(32, 64, 96),
-        strides=(1, 2, 2),
-        shortcut_kernel=3,
-        always_shortcut=True,
-    ),
-    # Stages 5-13: fine (8192 Gaussians from V0) and coarse (512 from V2) streams through the released
-    # hierarchical transformer (4 layers x 9 post-norm ops), decoded from the penultimate layer,
-    # splatted, aggregated with the pyramid (U-Net) and fused.
+    box_range=box_range,
+    # Stage 1: stages 4-5 of the VoVNet fused by the released FPN.
+    img_neck=dict(type='LaGSFPN'),
+    # Stages 2-3: the camera-aware depth net.
+    view_transformer=dict(depth_head=dict(type='CameraAwareDepthNet')),
+    # Stage 4: the first block of every pyramid stage has a 3x3x3 conv + BN shortcut (released).
+    voxel_backbone=dict(shortcut_kernel=3, always_shortcut=True),
+    # Stages 5-13: both streams through the released hierarchical transformer (4 layers x 9
+    # post-norm ops), decoded from the penultimate layer, splatted, aggregated with the pyramid
+    # (U-Net) and fused.
     encoder=dict(
-        type='LatentGaussianEncoder',
-        streams=dict(
-            fine=dict(
-                level=0,
-                in_channels=32,
-                num_points=8192,
-                scale_range=(0.1, 1.5),
-                query_proj=dict(),
-                head=_gaussian_head,
-            ),
-            coarse=dict(
-                level=2,
-                in_channels=96,
-                num_points=512,
-                scale_range=(1.0, 3.0),
-                query_proj=dict(),
-                head=_gaussian_head,
-            ),
-        ),
-        num_layers=4,
-        embed_dims=embed_dims,
-        num_classes=num_occ_classes,
-        free_class=free_label,
-        img_levels=(0,),
+        streams=dict(fine=_released_stream, coarse=_released_stream),
         transformer=dict(
             type='LaGSHierarchicalGaussianTransformer', img_channels=(embed_dims,), cross_attn_level=0
         ),
@@ -119,90 +50,31 @@ model = dict(
         keypoint_feats='features',
         keypoint_coords='sampled',
         serialize_queries=dict(depth=8, order='hilbert'),
-        splatter=dict(
-            # Released vsplat3d: every voxel of the cube of radius max(1, ceil(3 s_max / voxel))
-            # counts (no Mahalanobis cutoff), features 0 where the weight sum <= 1e-8, Gaussians of
-            # opacity <= 0 dropped.
-            cutoff=None,
-            scale_multiplier=3.0,
-            min_radius=1,
-            weight_eps=1e-8,
-            opacity_threshold=0.0,
-        ),
-        merge=dict(
-            type='LaGSVoxelAggregateFuse',
-            pyramid_channels=(32, 64, 96),
-            out_channels=embed_dims,
-            num_classes=num_occ_classes,
-        ),
+        merge=dict(type='LaGSVoxelAggregateFuse', out_channels=embed_dims, num_classes=num_occ_classes),
         coarse_stream='coarse',
         # Released: the Gaussian semantic loss over every voxel (mean over voxels, probabilities
         # clamped) and the dense voxel cross-entropy on the voxel predictor (camera mask), weight 10.
-        loss_semantic=dict(
-            type='GaussianSemanticLoss',
-            loss_weight=10.0,
-            free_weight=0.25,
-            visible_only=False,
-            normalize='count',
-            clamp_max=True,
-        ),
+        loss_semantic=dict(visible_only=False, normalize='count', clamp_max=True),
         loss_voxel=dict(type='LaGSVoxelCELoss', num_classes=num_occ_classes, loss_weight=10.0),
     ),
-    # Stage 14: the released dual-stream tracking head: 500 instance + 100 semantic queries, 4 layers of
-    # 12 ops, Hungarian matching + deep supervision.
+    # Stage 14: the released dual-stream tracking head (4 layers of 12 ops).
     decoder=dict(
-        type='TrackOccDecoder',
-        num_instance_queries=500,
-        num_semantic_queries=100,
-        num_layers=4,
-        embed_dims=embed_dims,
-        num_heads=8,
-        ffn_dims=1024,
-        deform_heads=8,
-        deform_points=4,
         dropout=0.1,
-        num_feature_levels=1,
         image_level=0,
-        thing_classes=thing_classes,
-        stuff_classes=stuff_classes,
-        free_label=free_label,
-        semantic_classes=semantic_classes,
+        # Released: the semantic queries classify over every class (things as regions, and free).
+        semantic_classes={{_base_.semantic_classes}},
         # stage 1 (f1): instance query features start at zero; stage 2 learns them (lags_tracking.py)
-        released_head=dict(learned_query_feats=False, pc_range=box_range),
+        released_head=dict(learned_query_feats=False),
         criterion=dict(
-            type='LaGSPanopticCriterion',
             num_match_points=None,  # released: the matching costs over every visible voxel
-            box_code_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2],  # PETR: velocity 0.2
-            inst_cls_loss=dict(_focal_loss, loss_weight=2.0),
-            inst_box_loss=dict(type='mmdet.L1Loss', loss_weight=0.25),
-            # mmdet's sigmoid CrossEntropyLoss passes class_weight to BCE as its positive weight.
-            inst_mask_loss=dict(_mask_bce_loss, class_weight=[8.0], loss_weight=100.0),
-            inst_dice_loss=dict(_dice_loss, loss_weight=5.0),
-            sem_cls_loss=dict(_focal_loss, loss_weight=2.0),
-            sem_mask_loss=dict(_mask_bce_loss, class_weight=None, loss_weight=5.0),
-            sem_dice_loss=dict(_dice_loss, loss_weight=5.0),
             inst_assigner=dict(
-                type='LaGSHungarianAssigner3D',
-                match_costs=[
-                    dict(type='mmdet.FocalLossCost', alpha=0.25, gamma=2.0, weight=2.0),
-                    dict(type='LaGSBBox3DL1Cost', weight=0.25),
-                    *_inst_mask_match_costs,
-                ],
+                match_costs=[_focal_cost, dict(type='LaGSBBox3DL1Cost', weight=0.25), *_inst_mask_match_costs]
             ),
-            sem_assigner=dict(type='LaGSHungarianAssigner3D', match_costs=_sem_match_costs),
+            sem_assigner=dict(match_costs=_sem_match_costs),
         ),
     ),
-    # Stage 18: the inference merge (released: one joint argmax over instance and semantic queries);
-    # its classes come from the decoder.
-    panoptic_fusion_head=dict(
-        type='LaGSPanopticFusionHead',
-        score_thr=0.2,
-        sem_score_thr=0.2,
-        mask_thr=0.5,
-        stuff_mask_thr=0.5,
-        overlap_thr=0.0,  # released: drops only queries that paint nothing (no 0.8-style filter)
-        merge_mode='joint',
-    ),
+    # Stage 18: released: one joint argmax over instance and semantic queries.
+    panoptic_fusion_head=dict(merge_mode='joint'),
 )
 
 # The one-stream encoder of the ablations (configs/ablations/lags-1s-*): the released hierarchical
@@ -222,24 +94,11 @@ fine_only_encoder = dict(
             scale_range=(0.1, 1.5),
             query_proj=dict(),
             head=_gaussian_head,
-            layer=dict(
-                type='LaGSFineStreamLayer',
-                num_heads=8,
-                window=1024,
-                ffn_channels=512,
-                sca_cfg=dict(num_heads=8, num_points=8),
-            ),
+            layer={{_base_.fine_stream_layer}},
         ),
     ),
     transformer=None,
     coarse_stream=None,
     keypoint_feats='query',
     keypoint_coords='means',
-)
-
-# Test-time Gaussian sampling from fixed seeds (VoxelToGaussianSampler.test_seed): the baselines of
-# Table I (configs/baselines/) share one single-frame model, and with this their single-frame outputs
-# are equal in every column whatever else drew from the global generator (CTVIS builds a head).
-seeded_test_sampling = dict(
-    streams=dict(fine=dict(sampler=dict(test_seed=0)), coarse=dict(sampler=dict(test_seed=1)))
 )

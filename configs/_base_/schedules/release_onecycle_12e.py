@@ -1,5 +1,7 @@
 # The training recipe of the authors' release (config/experiment/lags/optimizer/default.yaml and the
-# per-experiment files), both stages and both datasets: 12 epochs, 8 GPUs x 1 sample.
+# per-experiment files), both stages and both datasets: 12 epochs, 8 GPUs x 1 sample. The optimiser,
+# clipping and batch are the paper's (./adamw_onecycle_12e.py, inherited); the schedule, EMA, SyncBN
+# and the evaluation precision are the release's (set here).
 # - AdamW lr 2e-4 (image backbone 2e-5 via lr_mult), weight decay 0.01, gradient clipping 35 (the
 #   release clips in stage 1 only: stage-2 configs set `optim_wrapper = dict(clip_grad=None)`).
 # - OneCycle stepped once per EPOCH: total_steps = max_epochs + 1, pct_start = 1 / max_epochs (so the
@@ -14,25 +16,17 @@
 #   first averaging step iteration 3001 after a copy at iteration 3000 (0-based), as the release's
 #   EMAWeightAveraging(update_starting_at_step=3000) does.
 # - SyncBN when distributed (mmengine converts the model when `sync_bn` is set and DDP is on).
-# The seed (3407) and cudnn benchmark of the release belong to the paper configs' body:
-# `randomness = dict(seed=3407, deterministic=False)`, `env_cfg = dict(cudnn_benchmark=True)`
-# (default_runtime.py defines both keys, and mmengine refuses a key defined by two bases).
-lr = 2e-4
-backbone_lr_mult = 0.1
-max_epochs = 12
+# The seed (3407) and cudnn benchmark of the release are the runtime's: ../release_runtime.py (the
+# paper configs use it in place of ../default_runtime.py). ./release_onecycle_12e_fp32.py: float32.
+_base_ = ['./adamw_onecycle_12e.py']
+
+max_epochs = 12  # as the base; restated for the train loop and the OneCycle below
 warmup_iters = 500
 warmup_start_factor = 1.0 / 3.0
 onecycle_div_factor = 1.0
 onecycle_final_div_factor = 1e3
 ema_decay = 0.999
 ema_begin_iter = 3000
-
-optim_wrapper = dict(
-    type='LaGSBF16OptimWrapper',
-    optimizer=dict(type='AdamW', lr=lr, weight_decay=0.01),
-    paramwise_cfg=dict(custom_keys=dict(img_backbone=dict(lr_mult=backbone_lr_mult))),
-    clip_grad=dict(max_norm=35, norm_type=2),
-)
 
 param_scheduler = [
     # epoch-based: ParamSchedulerHook steps it after every epoch (the release's `Stepped` wrapper)
@@ -74,9 +68,7 @@ train_cfg = dict(type='EpochBasedTrainLoop', max_epochs=max_epochs, val_interval
 # The release evaluates as it trains: Lightning's bf16-mixed (every forward under bf16 autocast, so
 # mask logits and scores are bf16 before their thresholds) with TF32 matmuls (float32_matmul_precision
 # high), on GPUs. On CPU these loops run in float32 (`devices`): CPU runs of the paper configs are
-# checks against float32 references. Waymo configs set autocast=None (the release runs them in fp32).
+# checks against float32 references. Waymo: ./release_onecycle_12e_fp32.py (the release runs it in fp32).
 release_eval_precision = dict(autocast='bf16', float32_matmul_precision='high', devices=('cuda',))
 val_cfg = dict(type='LaGSValLoop', **release_eval_precision)
 test_cfg = dict(type='LaGSTestLoop', **release_eval_precision)
-
-auto_scale_lr = dict(enable=False, base_batch_size=8)

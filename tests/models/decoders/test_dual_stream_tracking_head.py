@@ -5,9 +5,14 @@ import torch
 
 from lags.models.decoders import LaGSDeformableAttention3D, LaGSDualStreamTrackingHead, TrackOccDecoderLayer
 
+#: The released box code's range (model.box_range in the paper configs).
+BOX_RANGE = (-51.2, -51.2, -1.0, 51.2, 51.2, 5.4)
+
 
 def test_head_rejects_bad_volume():
-    head = LaGSDualStreamTrackingHead(num_instance_queries=2, num_semantic_queries=2, num_layers=1).eval()
+    head = LaGSDualStreamTrackingHead(
+        BOX_RANGE, num_instance_queries=2, num_semantic_queries=2, num_layers=1
+    ).eval()
     with pytest.raises(ValueError, match='volume must be'):
         head(
             img_feats=torch.zeros(1, 1, 256, 2, 2),
@@ -20,7 +25,7 @@ def test_head_rejects_bad_volume():
 
 
 def test_f1_has_zero_instance_features():
-    head = LaGSDualStreamTrackingHead(num_instance_queries=3, learned_query_feats=False)
+    head = LaGSDualStreamTrackingHead(BOX_RANGE, num_instance_queries=3, learned_query_feats=False)
     feats, pos, ref = head.initial_instance_queries()
     assert head.inst_content is None and torch.equal(feats, torch.zeros(3, 256))
     assert pos.shape == (3, 256) and ref.shape == (3, 3)
@@ -49,7 +54,7 @@ def _released_decoder(**kw):
 
     from .conftest import tiny_decoder_cfg
 
-    cfg = tiny_decoder_cfg(semantic_classes=tuple(range(18)), released_head=dict(**kw))
+    cfg = tiny_decoder_cfg(semantic_classes=tuple(range(18)), released_head=dict(**kw), box_range=BOX_RANGE)
     dec = MODELS.build(cfg)
     dec.init_weights()
     return dec.eval()
@@ -97,7 +102,7 @@ def test_track_occ_decoder_released_rejects_missing_gaussians():
 
 
 def test_released_init_weights():
-    head = LaGSDualStreamTrackingHead(num_instance_queries=4, num_semantic_queries=3, num_layers=1)
+    head = LaGSDualStreamTrackingHead(BOX_RANGE, num_instance_queries=4, num_semantic_queries=3, num_layers=1)
     head.init_weights()
     assert torch.equal(head.inst_content.weight, torch.zeros(4, 256))
     assert (head.inst_ref.weight >= 0).all() and (head.inst_ref.weight <= 1).all()

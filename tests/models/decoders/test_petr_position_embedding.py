@@ -1,4 +1,4 @@
-"""LaGSPETRPositionEmbedding3D geometry and sine_encoding."""
+"""LaGSPETRPositionEmbedding3D geometry (the decoders' camera-ray encoding) and sine_encoding."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 from mmdet3d.registry import MODELS
 
-from lags.models.decoders import sine_encoding
+from lags.models.layers import sine_encoding
 
 from .conftest import make_lidar2img
 
@@ -23,7 +23,7 @@ def _pe(**kw):
 
 def test_depth_bins_hand_values():
     # i (i + 1) / 20 for i = 0..3 is 0, 0.1, 0.3, 0.6 of the 44 m range.
-    torch.testing.assert_close(_pe().depths, torch.tensor([1.0, 5.4, 14.2, 27.4]))
+    torch.testing.assert_close(_pe().bin_depths(), torch.tensor([1.0, 5.4, 14.2, 27.4]))
 
 
 def test_lifted_points_project_back_to_pixel_centres():
@@ -34,7 +34,7 @@ def test_lifted_points_project_back_to_pixel_centres():
     hom = torch.cat([pts, torch.ones_like(pts[..., :1])], -1)
     img = torch.einsum('bnij,bnhwdj->bnhwdi', l2i, hom)
     depth = img[..., 2]
-    torch.testing.assert_close(depth, pe.depths.expand_as(depth), atol=1e-4, rtol=1e-5)
+    torch.testing.assert_close(depth, pe.bin_depths().expand_as(depth), atol=1e-4, rtol=1e-5)
     u, v = img[..., 0] / depth, img[..., 1] / depth
     # cell (h, w) of a 4x6 map over a 32x48 image has its centre at ((w + 0.5) * 8, (h + 0.5) * 8)
     torch.testing.assert_close(u[0, 1, 2, 5, 3], torch.tensor(44.0), atol=1e-3, rtol=0)

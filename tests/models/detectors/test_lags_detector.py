@@ -95,6 +95,12 @@ def test_predict_equals_the_fusion_head_on_the_decoder_outputs(model):
         sample = model(data['inputs'], data['data_samples'], mode='predict')[0]
     assert torch.equal(sample.pred_pano_sem, expected['pano_sem'])
     assert torch.equal(sample.pred_pano_inst, expected['pano_inst'])
+    # a single-frame model's tracks: the merge's kept instance queries, ids = query index + 1
+    tracks = sample.pred_track_instances
+    assert torch.equal(tracks.ids, expected['inst_query_idx'].cpu() + 1)
+    assert torch.equal(tracks.labels, expected['inst_labels'].cpu())
+    assert torch.equal(tracks.boxes, expected['inst_boxes'].cpu())
+    assert set(sample.pred_pano_inst.unique().tolist()) - {0} <= set(tracks.ids.tolist())
 
 
 def test_missing_geometry_is_named(model):

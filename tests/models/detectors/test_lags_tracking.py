@@ -141,3 +141,36 @@ def test_tracking_inference_rejects_batches(model):
     )
     with pytest.raises(ValueError, match='one frame at a time'):
         model(data['inputs'], data['data_samples'], mode='predict')
+
+
+def test_predict_writes_the_reported_tracks_and_on_request_the_gaussians(model):
+    """``pred_track_instances`` are the tracker's reported tracks (every painted id among them, with
+    a dataset class, score and box each); ``pred_gaussians`` only when asked for."""
+    tracker, fusion = model.runtime_tracker, model.panoptic_fusion_head
+    saved = tracker.birth_score_thr, tracker.output_score_thr, tracker.track_score_thr
+    tracker.birth_score_thr = tracker.output_score_thr = tracker.track_score_thr = -1.0
+    saved_thr = fusion.score_thr
+    fusion.score_thr = 0.0
+    model.eval()
+    try:
+        for t, start in enumerate([True, False]):
+            img, sample = _frame(model, t, start)
+            data = model.data_preprocessor(
+                dict(inputs=dict(img=[img]), data_samples=[sample]), training=False
+            )
+            with torch.no_grad():
+                (out,) = model(data['inputs'], data['data_samples'], mode='predict', return_gaussians=t == 1)
+            tracks = out.pred_track_instances
+            k = len(tracks)
+            painted = set(out.pred_pano_inst.unique().tolist()) - {0}
+            assert k > 0 and painted and painted <= set(tracks.ids.tolist())
+            assert len(set(tracks.ids.tolist())) == k and tracks.ids.dtype == torch.long
+            assert set(tracks.labels.tolist()) <= set(model.decoder.thing_classes)
+            assert tracks.scores.shape == (k,) and tracks.boxes.shape == (k, 9)
+            assert ('pred_gaussians' in out) == (t == 1)
+        gauss = out.pred_gaussians
+        assert len(gauss) == sum(gauss.stream_sizes) and gauss.means.shape == (len(gauss), 3)
+        assert out.pred_occupancy.shape == out.pred_pano_sem.shape
+    finally:
+        tracker.birth_score_thr, tracker.output_score_thr, tracker.track_score_thr = saved
+        fusion.score_thr = saved_thr

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
 
@@ -11,44 +9,8 @@ from lags.models.layers import (
     LaGSHierarchicalGaussianTransformer,
     LaGSMultiStreamSMSA,
     LaGSMultiViewDeformableCrossAttention,
-    LaGSMultiViewSineEncoding,
-    LaGSPerspectiveRayEncoding,
-    image_padding_mask,
-    interleaved_sine_3d,
     project_keypoints,
 )
-
-
-def test_interleaved_sine_layout_is_y_x_z():
-    coords = torch.tensor([[0.1, 0.2, 0.3]])
-    emb = interleaved_sine_3d(coords, num_feats=4)
-    y = 0.2 * 2 * math.pi
-    assert emb.shape == (1, 12)
-    assert torch.allclose(emb[0, :2], torch.tensor([math.sin(y), math.cos(y)]))
-    with pytest.raises(ValueError, match=r'\(\.\.\., 3\)'):
-        interleaved_sine_3d(torch.zeros(2, 2))
-
-
-def test_padding_mask_and_sine_blocks():
-    mask = image_padding_mask((4, 5), (8, 10), (0, 2, 0, 2))
-    assert mask.shape == (4, 5) and mask[-1].all() and not mask[0, 0]
-    enc = LaGSMultiViewSineEncoding(embed_dims=8, num_feats=4, hidden_dims=8)
-    feats = enc.sine_features(mask.expand(1, 2, 4, 5))
-    assert feats.shape == (1, 2, 12, 4, 5)
-    assert enc(mask.expand(1, 2, 4, 5)).shape == (1, 2, 8, 4, 5)
-    with pytest.raises(ValueError, match=r'\(B, N, h, w\)'):
-        enc(mask)
-
-
-def test_ray_encoding_bins_and_shape_errors():
-    enc = LaGSPerspectiveRayEncoding(embed_dims=8, depth_bins=4, depth_range=(1.0, 9.0), hidden_dims=8)
-    assert torch.allclose(enc.depths(), torch.tensor([1.0, 1.8, 3.4, 5.8]))
-    out = enc(torch.eye(4).expand(1, 2, 4, 4), (3, 5), (6, 10))
-    assert out.shape == (1, 2, 8, 3, 5)
-    with pytest.raises(ValueError, match=r'\(B, N, 4, 4\)'):
-        enc(torch.eye(4), (3, 5), (6, 10))
-    with pytest.raises(ValueError, match='scaling'):
-        LaGSPerspectiveRayEncoding(scaling='sid')
 
 
 def test_unseen_queries_get_the_output_bias_only():

@@ -9,10 +9,9 @@ import pytest
 import torch
 from mmdet3d.registry import MODELS
 
-from lags.models.trackers import LaGSRuntimeTracker, LaGSTrackFrame, LaGSTrackInstances, transform_points
-from lags.structures import GridSpec
-
-from ._helpers import LO, OCC_RANGE, SIZE, detections, pose, redetect
+from lags.models.trackers import LaGSRuntimeTracker, LaGSTrackFrame
+from lags.structures import GridSpec, LaGSTrackInstances, transform_points
+from tests.structures._tracks import LO, OCC_RANGE, SIZE, detections, pose, redetect
 
 GRID = GridSpec(OCC_RANGE, (0.4, 0.4, 0.4))
 

@@ -4,23 +4,17 @@ Built on mmengine's ``BaseInferencer`` in the manner of mmdet3d's inferencers (a
 ``Config`` or dict, optional checkpoint, device; ``__call__`` over inputs with
 ``return_datasamples`` and ``out_dir``), plus :meth:`LaGSInferencer.step` for online use.
 
-How the outputs are obtained without touching the detector: the inferencer instruments the model
-from the outside, with
+The inferencer reads, never patches: a frame runs the model's data preprocessor and ``predict``
+(what ``test_step`` runs, so a frame gives the same numbers as ``tools/test.py`` does), and every
+output is read from the returned data sample: ``pred_pano_sem`` / ``pred_pano_inst``,
+``pred_track_instances`` (the track table, for the runtime tracker, an association baseline or a
+single-frame model alike) and, on request (``predict(return_gaussians=True)``), ``pred_gaussians``
+and ``pred_occupancy``.
 
-- a forward hook on ``model.encoder``, which keeps its ``EncoderOutput`` (the Gaussians);
-- a wrapper around ``model.runtime_tracker.update``, which keeps its ``LaGSTrackerOutput`` (the
-  reported tracks: ids, class logits, scores, boxes), or, for an association baseline
-  (``model.tracker`` a ``LaGSAssociator``), around its ``associate``, which keeps the track id of
-  each fused instance, and
-- a forward hook on ``model.panoptic_fusion_head`` for single-frame models (no tracker: ids are
-  query indices + 1).
-
-The model's own ``test_step`` (data preprocessor + ``predict``) runs unchanged, so a frame gives
-the same numbers as ``tools/test.py`` does.
-
-State per inferencer: the runtime tracker's attributes and the torch random-number state are saved
-after every successful step and put back before the next one, so two inferencers never share a
-sequence, even over one model object. The random state matters: at test time the encoder's
+State per inferencer: the tracker's state (``model.runtime_tracker.get_state()``) and the torch
+random-number state are saved after every successful step and put back (``set_state``) before the
+next one, so two inferencers never share a sequence, even over one model object; the model's
+tracker is left as it was found. The random state matters: at test time the encoder's
 ``VoxelToGaussianSampler`` (``test_mode='multinomial'``, the paper's) draws its Gaussians from
 torch's global generator, so a frame's output depends on the draws before it. Each inferencer owns
 one stream, seeded once (``seed``), like ``tools/test.py``'s run over the same frames seeded with
@@ -54,6 +48,7 @@ from ..engine.checkpoint import (
     partial_load_policy,
 )
 from ..evaluation.functional.prediction_io import prediction_path, save_prediction
+from ..structures.predictions import GAUSSIAN_FIELDS
 from .frames import FrameError, frame_from_info, sequence_flag, validate_frame
 
 #: Default time gap (s) above which a frame starts a new sequence: four nuScenes keyframe intervals
@@ -175,14 +170,9 @@ class LaGSInferencer(BaseInferencer):
         super().__init__(model, weights, device, scope='mmdet3d', show_progress=show_progress)
         self.device = torch.device(device)
         self._image_size = tuple(image_size) if image_size is not None else self._network_size()
-        self._install_probes()
-        tracker = self.model.runtime_tracker
-        self._state: dict | None = None
-        if tracker is not None:
-            saved = dict(vars(tracker))
-            tracker.reset()
-            self._state = dict(vars(tracker))
-            vars(tracker).update(saved)
+        _check_tracker(self.model.runtime_tracker)
+        #: The tracker state of this inferencer's sequence (``get_state()``; None: no tracker).
+        self._state: dict | None = self._fresh_state()
         self._prev_timestamp: float | None = None
         self._seq_image_size: tuple[int, int] | None = None
         self._frames_done = 0
@@ -269,49 +259,21 @@ class LaGSInferencer(BaseInferencer):
         size = self.cfg.get('image_size')
         return tuple(int(v) for v in size) if size is not None else None
 
-    # ------------------------------------------------------------------ probes
-    def _install_probes(self) -> None:
-        self._probe: dict[str, Any] = {}
-
-        def keep_encoder(_module, _args, output):
-            self._probe['encoder'] = output
-
-        def keep_fusion(_module, _args, output):
-            self._probe['fusion'] = output
-            # An association baseline relabels pano_inst in place after the fusion: keep the
-            # query-index ids (query + 1) its instances were built from.
-            self._probe['fused_inst'] = output[0]['pano_inst'].clone() if output else None
-
-        self._hooks = [
-            self.model.encoder.register_forward_hook(keep_encoder),
-            self.model.panoptic_fusion_head.register_forward_hook(keep_fusion),
-        ]
-        tracker = self.model.runtime_tracker
-        method = _reporting_method(tracker)
-        if method is not None and not getattr(getattr(tracker, method), '_lags_probe', False):
-            original = getattr(tracker, method)
-
-            def report(frame):
-                out = original(frame)
-                probe = getattr(tracker, '_lags_probe_sink', None)
-                if probe is not None:
-                    probe[method] = out
-                return out
-
-            # Several inferencers over one model share this wrapper; step() points the sink at the
-            # inferencer stepping now.
-            report._lags_probe = True
-            setattr(tracker, method, report)
-
     # ------------------------------------------------------------------ state
+    def _fresh_state(self) -> dict | None:
+        """The state of a reset tracker (a new sequence); the model's tracker is left as it was."""
+        tracker = self.model.runtime_tracker
+        if tracker is None:
+            return None
+        outside = tracker.get_state()
+        tracker.reset()
+        fresh = tracker.get_state()
+        tracker.set_state(outside)
+        return fresh
+
     def reset(self) -> None:
         """Forgets the sequence: the next frame starts a new one (fresh track ids)."""
-        if self.model.runtime_tracker is not None:
-            tracker = self.model.runtime_tracker
-            saved = dict(vars(tracker))
-            tracker.reset()
-            self._state = dict(vars(tracker))
-            vars(tracker).update(saved)
+        self._state = self._fresh_state()
         self._prev_timestamp = None
         self._seq_image_size = None
 
@@ -359,41 +321,36 @@ class LaGSInferencer(BaseInferencer):
         except OSError as exc:  # an image file the decoder refuses: the loader's message names it
             raise FrameError(str(exc)) from exc
         tracker = self.model.runtime_tracker
-        before = None if tracker is None else dict(vars(tracker))
+        # set_state copies the saved state in: a frame that fails half-way leaves self._state as it
+        # was, and the model's tracker goes back to what it held before.
+        outside = None if tracker is None else tracker.get_state()
         if tracker is not None:
-            # An associator updates its track lists in place: step on a copy, so a failed frame
-            # leaves the saved state as it was.
-            copied = _reporting_method(tracker) == 'associate'
-            vars(tracker).update(copy.deepcopy(self._state) if copied else self._state)
-            tracker._lags_probe_sink = self._probe
-        self._probe.clear()
+            tracker.set_state(self._state)
         outside_rng = self._get_rng()
         self._set_rng(self._rng)
         t0 = time.perf_counter()
         try:
-            (sample,) = self.model.test_step(pseudo_collate([data]))
+            # test_step's two parts, with the Gaussians asked of predict
+            batch = self.model.data_preprocessor(pseudo_collate([data]), False)
+            (sample,) = self.model(**batch, mode='predict', return_gaussians=return_gaussians)
         except Exception:
             self._set_rng(outside_rng)
             if tracker is not None:
-                vars(tracker).clear()
-                vars(tracker).update(before)
+                tracker.set_state(outside)
             raise
         latency = time.perf_counter() - t0
         self._rng = self._get_rng()
         self._set_rng(outside_rng)
         if tracker is not None:
-            tracker._lags_probe_sink = None
-            self._state = dict(vars(tracker))
-            self._state.pop('_lags_probe_sink', None)
-            vars(tracker).clear()
-            vars(tracker).update(before)
+            self._state = tracker.get_state()
+            tracker.set_state(outside)
         self._prev_timestamp = info['timestamp']
         self._seq_image_size = size
         self._frames_done += 1
         out = dict(
             pano_sem=sample.pred_pano_sem.numpy(),
             pano_inst=sample.pred_pano_inst.numpy(),
-            tracks=self._track_table(),
+            tracks=_track_table(sample),
             token=info['token'],
             scene=info['scene_token'],
             timestamp=info['timestamp'],
@@ -403,75 +360,9 @@ class LaGSInferencer(BaseInferencer):
             latency_s=latency,
         )
         if return_gaussians:
-            out['gaussians'] = self._gaussians()
+            out['gaussians'] = _gaussians(sample)
         if return_datasamples:
             out['data_sample'] = sample
-        return out
-
-    def _track_table(self) -> dict[str, np.ndarray]:
-        reported = self._probe.get('update')
-        if 'associate' in self._probe:
-            return self._associated_track_table()
-        if reported is not None:
-            inst = reported.instances
-            classes = self.model.panoptic_fusion_head.classes
-            labels = classes.thing_label(inst.cls_logits.argmax(-1)) if len(inst) else inst.ids.new_zeros(0)
-            ids, scores, boxes = inst.ids, inst.scores, inst.boxes
-        else:
-            fused = self._probe['fusion'][0]
-            ids, scores, labels, boxes = (
-                fused['inst_query_idx'] + 1,
-                fused['inst_scores'],
-                fused['inst_labels'],
-                fused['inst_boxes'],
-            )
-        boxes = (
-            _tensor_np(boxes).reshape(-1, boxes.shape[-1]) if boxes.numel() else np.zeros((0, 9), np.float32)
-        )
-        return dict(
-            id=_tensor_np(ids).astype(np.int64),
-            label=_tensor_np(labels).astype(np.int64),
-            score=_tensor_np(scores).astype(np.float32),
-            box=boxes[:, :7].astype(np.float32),
-            velocity=boxes[:, 7:9].astype(np.float32),
-        )
-
-    def _associated_track_table(self) -> dict[str, np.ndarray]:
-        """Tracks of an association baseline: the fused instances (query index + 1 in the fusion's
-        ``pano_inst``) that the associator gave a track id (> 0), with the fusion's class, score and
-        box, in the fusion's order."""
-        fused = self._probe['fusion'][0]
-        ids = np.asarray(self._probe['associate'], np.int64).reshape(-1)
-        before = _tensor_np(self._probe['fused_inst'])
-        values = np.unique(before[before > 0]).astype(np.int64)  # as instances_from_panoptic orders them
-        track_of = dict(zip(values.tolist(), ids.tolist()))
-        query_ids = (_tensor_np(fused['inst_query_idx']).astype(np.int64) + 1).tolist()
-        rows = [i for i, q in enumerate(query_ids) if track_of.get(q, 0) > 0]
-        boxes = fused['inst_boxes']
-        boxes = (
-            _tensor_np(boxes).reshape(-1, boxes.shape[-1]) if boxes.numel() else np.zeros((0, 9), np.float32)
-        )
-        return dict(
-            id=np.array([track_of[query_ids[i]] for i in rows], np.int64),
-            label=_tensor_np(fused['inst_labels']).astype(np.int64)[rows],
-            score=_tensor_np(fused['inst_scores']).astype(np.float32)[rows],
-            box=boxes[rows, :7].astype(np.float32),
-            velocity=boxes[rows, 7:9].astype(np.float32),
-        )
-
-    def _gaussians(self) -> dict | None:
-        enc = self._probe.get('encoder')
-        gauss = None if enc is None else enc.gaussians
-        if gauss is None:
-            return None
-        out = {
-            key: _tensor_np(getattr(gauss, key)[0])
-            for key in ('means', 'scales', 'rotations', 'opacities', 'features', 'semantic_logits')
-        }
-        out['stream_sizes'] = list(gauss.stream_sizes)
-        out['stream_names'] = list(gauss.stream_names)
-        if enc.occupancy is not None:
-            out['occupancy'] = _tensor_np(enc.occupancy[0])
         return out
 
     # ------------------------------------------------------------------ offline
@@ -514,22 +405,45 @@ class LaGSInferencer(BaseInferencer):
         return super().__call__(inputs, return_datasamples=return_datasamples, batch_size=1, **kwargs)
 
 
-def _reporting_method(tracker: Any) -> str | None:
-    """The tracker method whose output gives a frame's tracks: ``update`` of the runtime tracker
-    (a ``LaGSTrackerOutput``), ``associate`` of an association baseline (``LaGSAssociator``: (K,)
-    track ids of the fused instances); None without a tracker."""
-    if tracker is None:
-        return None
-    from ..models.trackers.associators import LaGSAssociator
-
-    if isinstance(tracker, LaGSAssociator):
-        return 'associate'
-    if not callable(getattr(tracker, 'update', None)):
+def _check_tracker(tracker: Any) -> None:
+    """The inferencer keeps one sequence per inferencer through the tracker's state protocol."""
+    missing = [m for m in ('reset', 'get_state', 'set_state') if not callable(getattr(tracker, m, None))]
+    if tracker is not None and missing:
         raise TypeError(
-            f'model.runtime_tracker {type(tracker).__name__} has neither update() (a runtime tracker) '
-            'nor is a LaGSAssociator (associate()): LaGSInferencer cannot report its tracks'
+            f'model.runtime_tracker {type(tracker).__name__} lacks {missing}: LaGSInferencer needs '
+            'reset() / get_state() / set_state(state) (lags.structures.tracker_state.TrackerStateMixin)'
         )
-    return 'update'
+
+
+def _track_table(sample: Any) -> dict[str, np.ndarray]:
+    """The frame's tracks from ``sample.pred_track_instances`` (written by ``LaGS.predict``)."""
+    if 'pred_track_instances' not in sample:
+        raise KeyError(
+            'the model wrote no pred_track_instances into the data sample; LaGSInferencer serves '
+            'models whose predict() reports its tracks there (lags.models.detectors.LaGS)'
+        )
+    tracks = sample.pred_track_instances
+    boxes = _tensor_np(tracks.boxes).astype(np.float32)
+    return dict(
+        id=_tensor_np(tracks.ids).astype(np.int64),
+        label=_tensor_np(tracks.labels).astype(np.int64),
+        score=_tensor_np(tracks.scores).astype(np.float32),
+        box=boxes[:, :7],
+        velocity=boxes[:, 7:9],
+    )
+
+
+def _gaussians(sample: Any) -> dict | None:
+    """The frame's Gaussians from ``sample.pred_gaussians`` (None: the encoder has none)."""
+    if 'pred_gaussians' not in sample:
+        return None
+    gauss = sample.pred_gaussians
+    out = {key: _tensor_np(getattr(gauss, key)) for key in GAUSSIAN_FIELDS}
+    out['stream_sizes'] = list(gauss.stream_sizes)
+    out['stream_names'] = list(gauss.stream_names)
+    if 'pred_occupancy' in sample:
+        out['occupancy'] = _tensor_np(sample.pred_occupancy)
+    return out
 
 
 def scene_frames(infos: Sequence[Mapping], data_root: str) -> list[dict]:

@@ -9,6 +9,7 @@ from . import (  # noqa: F401  (registration)
     necks,
     task_modules,
     trackers,
+    tracking_heads,
     view_transformers,
     voxel_encoders,
 )

@@ -34,7 +34,14 @@ class _StubModel:
         m = box_mask(2 + self.t, 5 + self.t, 3, 6)
         inst[m], sem[m] = 2, CAR
         self.t += 1
-        return [dict(pano_sem=torch.as_tensor(sem), pano_inst=torch.as_tensor(inst))]
+        # the merge's kept instance queries: query 1, with its score, dataset class and box
+        kept = dict(
+            inst_query_idx=torch.tensor([1]),
+            inst_scores=torch.tensor([0.9]),
+            inst_labels=torch.tensor([CAR]),
+            inst_boxes=torch.zeros(1, 9),
+        )
+        return [dict(pano_sem=torch.as_tensor(sem), pano_inst=torch.as_tensor(inst), **kept)]
 
 
 def sample(start: bool) -> Det3DDataSample:
@@ -50,6 +57,10 @@ def test_predict_associated_gives_track_ids_to_the_merged_instances(name):
         values = np.unique(result['pano_inst'].numpy())
         assert len(values) == 2 and values[0] == 0  # background and one instance
         ids.append(int(values[1]))
+        # the track table lists the painted track, with the merge's class and score
+        tracks = result['tracks']
+        assert tracks.ids.tolist() == [ids[-1]] and tracks.labels.tolist() == [CAR]
+        assert tracks.scores.tolist() == pytest.approx([0.9]) and tracks.boxes.shape == (1, 9)
     assert len(set(ids)) == 1
 
 

@@ -10,23 +10,20 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
-from mmdet.models.layers import MLP, inverse_sigmoid
+from mmdet.models.layers import MLP
 from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule, bias_init_with_prob
 from torch import Tensor, nn
 
+from ..layers.positional_encodings import (
+    LaGSMultiViewSineEmbedding,
+    LaGSPETRPositionEmbedding3D,
+    image_padding_mask,
+    sine_encoding,
+)
 from ..layers.query_mlp import LaGSQueryMLP
-from .multiview_sine_embedding import LaGSMultiViewSineEmbedding
-from .petr_position_embedding import LaGSPETRPositionEmbedding3D
-from .positional_encoding import sine_encoding
+from ..task_modules.released_box_coder import RELEASED_CODE_SIZE, ReleasedBoxCoder
 from .track_occ_decoder_layer import TrackOccDecoderLayer
-
-#: Box-code dims of the released head that hold x, y, z (sigmoid + reference refinement).
-RELEASED_CENTRE_DIMS = (0, 1, 4)
-#: Index into the released code [x, y, log w, log l, z, log h, sin, cos, vx, vy] of each dim of this
-#: package's code [x, y, z, log l, log w, log h, sin, cos, vx, vy] (the yaw convention is not converted).
-RELEASED_TO_BOX_CODE = (0, 1, 4, 3, 2, 5, 6, 7, 8, 9)
 
 
 @MODELS.register_module()
@@ -52,8 +49,9 @@ class LaGSDualStreamTrackingHead(BaseModule):
         pos_num_feats: sine channels per axis of query / keypoint positions (128).
         pos_axis_order: axis order of the 3-D sine encodings ((y, x, z) = (1, 0, 2) released).
         head_hidden_layers: hidden layers of the prediction MLPs (2).
-        box_code_size: box code width (10).
-        pc_range: box normalisation range (metres, min xyz, max xyz).
+        pc_range: the box range (metres, min xyz, max xyz) of the released box code
+            (:class:`~lags.models.task_modules.ReleasedBoxCoder`); no default: the decoder hands it
+            ``model.box_range``.
         voxel_range: range the volume covers.
         clamp_voxel_reference_points: clamp the volume-normalised references to the volume.
         perspective_embedding: config of the image 3-D (perspective) position embedding.
@@ -62,6 +60,7 @@ class LaGSDualStreamTrackingHead(BaseModule):
 
     def __init__(
         self,
+        pc_range: Sequence[float],
         num_instance_queries: int = 500,
         num_semantic_queries: int = 100,
         num_instance_classes: int = 10,
@@ -78,8 +77,6 @@ class LaGSDualStreamTrackingHead(BaseModule):
         pos_num_feats: int = 128,
         pos_axis_order: Sequence[int] = (1, 0, 2),
         head_hidden_layers: int = 2,
-        box_code_size: int = 10,
-        pc_range: Sequence[float] = (-51.2, -51.2, -1.0, 51.2, 51.2, 5.4),
         voxel_range: Sequence[float] = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4),
         clamp_voxel_reference_points: bool = True,
         perspective_embedding: dict | None = None,
@@ -88,15 +85,15 @@ class LaGSDualStreamTrackingHead(BaseModule):
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
-        for name, rng in (('pc_range', pc_range), ('voxel_range', voxel_range)):
-            if len(rng) != 6:
-                raise ValueError(f'{name} must have 6 values (min xyz, max xyz), got {rng}')
+        if len(voxel_range) != 6:
+            raise ValueError(f'voxel_range must have 6 values (min xyz, max xyz), got {voxel_range}')
+        self.box_coder = ReleasedBoxCoder(pc_range)
         self.embed_dims = embed_dims
         self.num_layers = num_layers
         self.num_semantic_classes = num_semantic_classes
         self.pos_num_feats = pos_num_feats
         self.pos_axis_order = tuple(pos_axis_order)
-        self.pc_range = tuple(float(v) for v in pc_range)
+        self.pc_range = self.box_coder.box_range
         self.voxel_range = tuple(float(v) for v in voxel_range)
         self.clamp_voxel_reference_points = clamp_voxel_reference_points
         self.cls_prior_prob = cls_prior_prob
@@ -147,7 +144,7 @@ class LaGSDualStreamTrackingHead(BaseModule):
         self.sem_mask_head = LaGSQueryMLP(embed_dims, embed_dims, head_hidden_layers)
         self.inst_cls_head = LaGSQueryMLP(embed_dims, num_instance_classes, head_hidden_layers, True)
         self.sem_cls_head = LaGSQueryMLP(embed_dims, num_semantic_classes, head_hidden_layers, True)
-        self.box_head = LaGSQueryMLP(embed_dims, box_code_size, head_hidden_layers)
+        self.box_head = LaGSQueryMLP(embed_dims, RELEASED_CODE_SIZE, head_hidden_layers)
 
     def init_weights(self) -> None:
         """The released initialisation: Xavier-uniform weights and zero biases for every decoder-layer
@@ -185,9 +182,8 @@ class LaGSDualStreamTrackingHead(BaseModule):
 
     def voxel_reference(self, ref01: Tensor) -> Tensor:
         """[0, 1] of ``pc_range`` -> [0, 1] of ``voxel_range`` (clamped when configured)."""
-        pc_min, pc_max = ref01.new_tensor(self.pc_range[:3]), ref01.new_tensor(self.pc_range[3:])
         vx_min, vx_max = ref01.new_tensor(self.voxel_range[:3]), ref01.new_tensor(self.voxel_range[3:])
-        metres = ref01 * (pc_max - pc_min) + pc_min
+        metres = self.box_coder.denormalise(ref01)
         out = (metres - vx_min) / (vx_max - vx_min)
         return out.clamp(0.0, 1.0) if self.clamp_voxel_reference_points else out
 
@@ -198,12 +194,7 @@ class LaGSDualStreamTrackingHead(BaseModule):
         """(B, N, h, w) bool, True on padded cells: the image mask (padding ``(left, right, top,
         bottom)`` pixels) resized to the feature grid by nearest neighbour."""
         bsz, ncam, h, w = feat_shape
-        img_h, img_w = img_shape
-        left, right, top, bottom = (int(v) for v in img_padding)
-        mask = torch.ones((1, 1, img_h, img_w), dtype=torch.uint8, device=device)
-        mask[..., top : img_h - bottom, left : img_w - right] = 0
-        mask = F.interpolate(mask, size=(h, w), mode='nearest').bool()
-        return mask.expand(bsz, ncam, h, w)
+        return image_padding_mask((h, w), img_shape, img_padding, device).expand(bsz, ncam, h, w)
 
     def image_embedding(
         self, img_feats: Tensor, img2lidar: Tensor, img_shape: tuple[int, int], padding: Tensor
@@ -308,12 +299,8 @@ class LaGSDualStreamTrackingHead(BaseModule):
             trace.update(semantic_layers=sem_q, instance_layers=inst_q)
 
         raw = self.box_head(inst_q)
-        refined = raw.clone()
-        centre = (raw[..., list(RELEASED_CENTRE_DIMS)] + inverse_sigmoid(inst_ref01)[:, None]).sigmoid()
-        refined[..., list(RELEASED_CENTRE_DIMS)] = centre
-        new_ref = centre[:, -1]
-        pc_min, pc_max = raw.new_tensor(self.pc_range[:3]), raw.new_tensor(self.pc_range[3:])
-        refined[..., list(RELEASED_CENTRE_DIMS)] = centre * (pc_max - pc_min) + pc_min
+        refined, centre01 = self.box_coder.refine_centre(raw, inst_ref01[:, None])
+        new_ref = centre01[:, -1]
         return dict(
             sem_cls_logits=self.sem_cls_head(sem_q),
             sem_mask_embed=self.sem_mask_head(sem_q),

@@ -20,10 +20,11 @@ from mmengine.model import BaseModule, bias_init_with_prob
 from torch import Tensor, nn
 
 from ...structures import GridSpec, PanopticClasses
+from ..layers.positional_encodings import sine_encoding
 from ..task_modules.box_coder_3d import BOX_CODE_SIZE
+from ..task_modules.released_box_coder import released_code_to_box_code
 from ..utils import inject_shared
-from .dual_stream_tracking_head import RELEASED_TO_BOX_CODE, LaGSDualStreamTrackingHead
-from .positional_encoding import sine_encoding
+from .dual_stream_tracking_head import LaGSDualStreamTrackingHead
 
 
 @MODELS.register_module()
@@ -57,6 +58,8 @@ class TrackOccDecoder(BaseModule):
             arguments and the volume range from ``grid``. The interface stays the same: reference points
             in and out are [0, 1] over the grid, boxes are this package's codes.
         image_level: the image feature level the released head reads (V99: 0, R50: 2); unused otherwise.
+        box_range: the released box code's range (``model.box_range``, the detector fills it in), given
+            to the released head as its ``pc_range``; None: the head's config gives ``pc_range``.
     """
 
     def __init__(
@@ -84,6 +87,7 @@ class TrackOccDecoder(BaseModule):
         semantic_classes: Sequence[int] | None = None,
         released_head: dict | None = None,
         image_level: int = 0,
+        box_range: Sequence[float] | None = None,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
@@ -132,6 +136,7 @@ class TrackOccDecoder(BaseModule):
                     pos_num_feats=pos_num_feats,
                     voxel_range=tuple(self.grid.range),
                     with_keypoint_attn=with_gaussian_attn,
+                    **({} if box_range is None else dict(pc_range=tuple(float(v) for v in box_range))),
                 )
             )
             return
@@ -348,14 +353,10 @@ class TrackOccDecoder(BaseModule):
         return dict(layers=layers, inst_queries=inst, inst_ref_points=inst_ref, num_track_queries=num_track)
 
     def _grid01_to_pc01(self, points01: Tensor) -> Tensor:
-        pc = self.head.pc_range
-        lo, hi = points01.new_tensor(pc[:3]), points01.new_tensor(pc[3:])
-        return (self.grid.denormalise(points01) - lo) / (hi - lo)
+        return self.head.box_coder.normalise(self.grid.denormalise(points01))
 
     def _pc01_to_grid01(self, points01: Tensor) -> Tensor:
-        pc = self.head.pc_range
-        lo, hi = points01.new_tensor(pc[:3]), points01.new_tensor(pc[3:])
-        return self.grid.normalise(lo + points01 * (hi - lo))
+        return self.grid.normalise(self.head.box_coder.denormalise(points01))
 
     def query_pos(self, ref_points01: Tensor) -> Tensor:
         """The released head's positional embedding of instance queries at ``ref_points01``.
@@ -427,7 +428,7 @@ class TrackOccDecoder(BaseModule):
             inst_pos=pos,
             inst_ref01=ref,
         )
-        boxes = out['box_code'][..., list(RELEASED_TO_BOX_CODE)]
+        boxes = released_code_to_box_code(out['box_code'])
         centre01 = self.grid.normalise(boxes[..., :3])
         layers = [
             dict(

@@ -14,13 +14,14 @@ from mmdet3d.structures import Det3DDataSample
 from torch import Tensor
 
 from ...structures import NO_GT, GridSpec
+from ...structures.predictions import gaussian_predictions, track_predictions
+from ...structures.track_instances import LaGSTrackInstances
 from ..encoders.encoder_output import EncoderOutput
 from ..losses.depth_loss import pad_depth_like_images
 from ..trackers.associators import LaGSAssociator, instances_from_panoptic, relabel
-from ..trackers.pf_track_refiner_loss import grid_pose
-from ..trackers.runtime_tracker import LaGSTrackFrame
-from ..trackers.track_instances import LaGSTrackInstances
+from ..trackers.runtime_tracker import LaGSTrackFrame, instances_from_decoded
 from ..utils import inject_shared
+from ..utils.sample_meta import grid_pose, meta, sequence_start, stack_meta, timestamp
 
 #: The modules of the single-frame model (what ``frozen`` must list to train only tracking parts).
 SINGLE_FRAME_MODULES = (
@@ -31,26 +32,6 @@ SINGLE_FRAME_MODULES = (
     'encoder',
     'decoder',
 )
-
-
-def _meta(sample: Det3DDataSample, key: str, index: int = 0):
-    """One metainfo entry of a data sample, with an error that names the missing key."""
-    if key not in sample.metainfo:
-        raise KeyError(
-            f'data sample {index} has no metainfo {key!r} (has {sorted(sample.metainfo)}); the pipeline '
-            'must load it (LaGSLoadMultiViewImages, LaGSGridFrame, LaGSPackOccInputs meta_keys; tracking '
-            "also needs 'ego2global', 'timestamp' and 'sequence_start')"
-        )
-    return sample.metainfo[key]
-
-
-def _stack_meta(samples: Sequence[Det3DDataSample], key: str, device: torch.device) -> Tensor:
-    """(B, ...) float32 tensor of one per-sample metainfo matrix (e.g. ``grid2img`` (N, 4, 4))."""
-    values = [
-        torch.as_tensor(np.asarray(_meta(sample, key, i)), dtype=torch.float32)
-        for i, sample in enumerate(samples)
-    ]
-    return torch.stack(values).to(device)
 
 
 @dataclass
@@ -114,6 +95,10 @@ class LaGS(Base3DDetector):
     Args:
         grid: the voxel grid, ``dict(range=[x_min, y_min, z_min, x_max, y_max, z_max] m,
             voxel_size=[3] m, frame='lidar' | 'ego')``; handed to every sub-module that takes it.
+        box_range: [x0, y0, z0, x1, y1, z1] metres, the box range of the released box code
+            (:class:`~lags.models.task_modules.ReleasedBoxCoder`; the release: +-51.2 m, z [-1, 5.4]),
+            handed to the decoder (its released head) and the refiner as their ``pc_range``; None:
+            they take theirs from their own configs (a model without the released heads needs none).
         img_backbone / img_neck / view_transformer / voxel_backbone / encoder / decoder: configs.
         panoptic_fusion_head: ``LaGSPanopticFusionHead`` config (classes come from the decoder).
         lss_level: index of the neck level (stride ``view_transformer.downsample``) that is lifted.
@@ -150,6 +135,7 @@ class LaGS(Base3DDetector):
         assoc_head: dict | None = None,
         assoc_loss: dict | None = None,
         frozen: Sequence[str] = (),
+        box_range: Sequence[float] | None = None,
         data_preprocessor: dict | None = None,
         train_cfg: dict | None = None,
         test_cfg: dict | None = None,
@@ -162,7 +148,10 @@ class LaGS(Base3DDetector):
         self.view_transformer = MODELS.build(inject_shared(view_transformer, grid=self.grid))
         self.voxel_backbone = MODELS.build(voxel_backbone)
         self.encoder = MODELS.build(inject_shared(encoder, grid=self.grid))
-        self.decoder = MODELS.build(inject_shared(decoder, grid=self.grid))
+        # The released box code's range, like the grid, is one value the stages that use it share.
+        self.box_range = None if box_range is None else tuple(float(v) for v in box_range)
+        boxes = {} if self.box_range is None else dict(box_range=self.box_range)
+        self.decoder = MODELS.build(inject_shared(decoder, grid=self.grid, **boxes))
         self._check_encoder_decoder()
         self.lss_level = lss_level
         classes = self.decoder.classes
@@ -185,7 +174,11 @@ class LaGS(Base3DDetector):
         if refiner is not None:
             self.refiner = MODELS.build(
                 inject_shared(
-                    refiner, grid=self.grid, embed_dims=self.decoder.embed_dims, num_classes=classes.num_thing
+                    refiner,
+                    grid=self.grid,
+                    embed_dims=self.decoder.embed_dims,
+                    num_classes=classes.num_thing,
+                    **({} if self.box_range is None else dict(pc_range=self.box_range)),
                 )
             )
         self.refiner_loss = None
@@ -260,7 +253,7 @@ class LaGS(Base3DDetector):
 
     def _check_frame(self, samples: Sequence[Det3DDataSample]) -> None:
         for i, sample in enumerate(samples):
-            frame = _meta(sample, 'grid_frame', i)
+            frame = meta(sample, 'grid_frame', i)
             if frame != self.grid.frame:
                 raise ValueError(
                     f'data sample {i} is in grid frame {frame!r} (LaGSGridFrame in the pipeline) but '
@@ -279,16 +272,16 @@ class LaGS(Base3DDetector):
         self._check_frame(samples)
         device = imgs.device
         img_feats = self.extract_img_feat(imgs)
-        grid2img = _stack_meta(samples, 'grid2img', device)
+        grid2img = stack_meta(samples, 'grid2img', device)
         img_shape = tuple(int(v) for v in imgs.shape[-2:])
         # The lifting's image -> grid matrix (float64 in the data, rounded to float32 once, as released);
         # the camera vector of a camera-aware depth net reads the static calibrated camera -> grid.
-        camera = dict(cam2img=_stack_meta(samples, 'cam2img', device))
-        camera['img_aug_matrix'] = _stack_meta(samples, 'img_aug_mat', device)
+        camera = dict(cam2img=stack_meta(samples, 'cam2img', device))
+        camera['img_aug_matrix'] = stack_meta(samples, 'img_aug_mat', device)
         if getattr(self.view_transformer, 'needs_camera_params', False):
-            camera['cam2grid'] = _stack_meta(samples, 'cam2grid', device)
+            camera['cam2grid'] = stack_meta(samples, 'cam2grid', device)
         volume, depth = self.view_transformer(
-            img_feats[self.lss_level], img2grid=_stack_meta(samples, 'img2grid', device), **camera
+            img_feats[self.lss_level], img2grid=stack_meta(samples, 'img2grid', device), **camera
         )
         pyramid = self.voxel_backbone(volume)
         enc = self.encoder(pyramid, img_feats, grid2img, img_shape)
@@ -390,7 +383,7 @@ class LaGS(Base3DDetector):
         tracks: LaGSTrackInstances | None = None
         prev_pose = prev_time = None
         for t, sample in enumerate(clip):
-            pose, time = grid_pose(sample), float(_meta(sample, 'timestamp'))
+            pose, time = grid_pose(sample), timestamp(sample)
             if tracks is not None:
                 tracks = self._mover().move(tracks, prev_pose, pose, time - prev_time)
             out = self._forward_frame(imgs[t : t + 1], [sample], tracks)
@@ -398,7 +391,7 @@ class LaGS(Base3DDetector):
             losses, assigned_ids = self._frame_losses(out, imgs[t : t + 1], [sample], track_gt_ids=fixed)
             # Detached after decoding, before refinement: an earlier frame's decoder gets no
             # gradient from later frames, the refiner does (through the track queries).
-            frame = LaGSTrackInstances.from_decoded(out.decoder, tracks, **self._buffer_sizes).detach()
+            frame = instances_from_decoded(out.decoder, tracks, **self._buffer_sizes).detach()
             frame = frame.replace(gt_ids=assigned_ids[0].to(frame.device))
             refined = self._refine(frame)
             if self.refiner_loss is not None and refined is not frame:
@@ -413,22 +406,63 @@ class LaGS(Base3DDetector):
             prev_pose, prev_time = pose, time
 
     # ------------------------------------------------------------------ inference
-    def predict(self, batch_inputs_dict: dict, batch_data_samples: list[Det3DDataSample], **kwargs):
+    def predict(
+        self,
+        batch_inputs_dict: dict,
+        batch_data_samples: list[Det3DDataSample],
+        return_gaussians: bool | None = None,
+        **kwargs,
+    ) -> list[Det3DDataSample]:
+        """Predicts each sample's panoptic volumes and tracks (and, on request, its Gaussians).
+
+        Writes into each data sample:
+
+        - ``pred_pano_sem`` / ``pred_pano_inst``: (X, Y, Z) int64 class / instance id (0: none);
+        - ``pred_track_instances`` (``lags.structures.predictions.track_predictions``): ``ids`` (K,),
+          ``scores`` (K,), ``labels`` (K,) dataset classes, ``boxes`` (K, 9) grid frame: the runtime
+          tracker's reported tracks; an association baseline's fused instances it gave an id; for a
+          single-frame model the fused instances, ids = query index + 1;
+        - with ``return_gaussians`` (None: ``test_cfg['return_gaussians']``, default False) and an
+          encoder that has Gaussians: ``pred_gaussians`` (one row per Gaussian,
+          ``gaussian_predictions``) and ``pred_occupancy`` (X, Y, Z) splatted occupancy, eq. (1).
+        """
+
         imgs = batch_inputs_dict['imgs']
         if self.runtime_tracker is None:
             out = self._forward_frame(imgs, batch_data_samples)
             results = self.panoptic_fusion_head(out.decoder, out.encoder.voxel_feats)
+            for result in results:
+                result['tracks'] = track_predictions(
+                    result['inst_query_idx'] + 1,
+                    result['inst_scores'],
+                    result['inst_labels'],
+                    result['inst_boxes'],
+                )
+                result['encoder'] = out.encoder
         elif isinstance(self.runtime_tracker, LaGSAssociator):
             results = [self._predict_associated(imgs, batch_data_samples)]
         else:
             results = [self._predict_tracking(imgs, batch_data_samples)]
-        for sample, result in zip(batch_data_samples, results):
+        if return_gaussians is None:
+            return_gaussians = bool((self.test_cfg or {}).get('return_gaussians', False))
+        for b, (sample, result) in enumerate(zip(batch_data_samples, results)):
             sample.set_field(result['pano_sem'].cpu(), 'pred_pano_sem')
             sample.set_field(result['pano_inst'].cpu(), 'pred_pano_inst')
+            sample.set_field(result['tracks'], 'pred_track_instances')
+            enc = result['encoder']
+            if return_gaussians and enc.gaussians is not None:
+                sample.set_field(gaussian_predictions(enc.gaussians, b), 'pred_gaussians')
+                if enc.occupancy is not None:
+                    sample.set_field(enc.occupancy[b].detach().cpu(), 'pred_occupancy')
         return batch_data_samples
 
     def _predict_tracking(self, imgs: Tensor, samples: list[Det3DDataSample]) -> dict:
-        """One frame of sequential tracking inference; ids come from the runtime tracker."""
+        """One frame of sequential tracking inference; ids come from the runtime tracker.
+
+        Returns the fusion head's result with ``tracks`` (the reported tracks, ``track_predictions``)
+        and ``encoder`` (the frame's ``EncoderOutput``).
+        """
+
         if len(samples) != 1:
             raise ValueError(
                 f'tracking inference runs one frame at a time, got a batch of {len(samples)}: set '
@@ -438,11 +472,11 @@ class LaGS(Base3DDetector):
         tracker = self.runtime_tracker
         tracks = tracker.propagate(
             grid_pose(sample),
-            float(_meta(sample, 'timestamp')),
-            sequence_start=bool(_meta(sample, 'sequence_start')),
+            timestamp(sample),
+            sequence_start=sequence_start(sample),
         )
         out = self._forward_frame(imgs, samples, tracks)
-        decoded = LaGSTrackInstances.from_decoded(out.decoder, tracks, **self._buffer_sizes)
+        decoded = instances_from_decoded(out.decoder, tracks, **self._buffer_sizes)
         # The decoder puts the track queries first; the release's slots are the detection queries
         # first, then the tracks (slot -> decoder row).
         num, num_tracks = len(decoded), out.decoder['num_track_queries']
@@ -456,16 +490,21 @@ class LaGS(Base3DDetector):
                 refined=None if refined is head else refined,
             )
         )
+        inst = reported.instances
         probs, ids = self.panoptic_fusion_head.tracked_scores(
-            num,
-            decoded.num_classes,
-            rows[reported.frame_index],
-            reported.instances.ids,
-            reported.instances.cls_logits,
+            num, decoded.num_classes, rows[reported.frame_index], inst.ids, inst.cls_logits
         )
-        return self.panoptic_fusion_head(
+        result = self.panoptic_fusion_head(
             out.decoder, out.encoder.voxel_feats, inst_ids=[ids], inst_probs=[probs]
         )[0]
+        labels = (
+            self.panoptic_fusion_head.classes.thing_label(inst.cls_logits.argmax(-1))
+            if len(inst)
+            else inst.ids.new_zeros(0)
+        )
+        result['tracks'] = track_predictions(inst.ids, inst.scores, labels, inst.boxes)
+        result['encoder'] = out.encoder
+        return result
 
     def _predict_associated(self, imgs: Tensor, samples: list[Det3DDataSample]) -> dict:
         """One frame of a single-frame model whose ids come from an association baseline.
@@ -473,8 +512,11 @@ class LaGS(Base3DDetector):
         The frame is decoded without track queries and merged as a single frame (ids = query
         index + 1); the associator (``model.tracker``, e.g. ``LaGSMinVISAssociator``) then maps each
         merged instance to a track id from its voxels, class, pose and decoded query embedding
-        (``inst_queries`` (1, Q, C)).
+        (``inst_queries`` (1, Q, C)). Returns the fusion head's result with ``pano_inst`` relabelled,
+        ``tracks`` (the fused instances given a track id, in the fusion's order, with its class,
+        score and box) and ``encoder`` (the frame's ``EncoderOutput``).
         """
+
         if len(samples) != 1:
             raise ValueError(
                 f'association runs one frame at a time, got a batch of {len(samples)}: set '
@@ -493,12 +535,25 @@ class LaGS(Base3DDetector):
             result['pano_sem'].cpu().numpy(),
             pano_inst,
             grid_pose(sample).numpy(),
-            bool(_meta(sample, 'sequence_start')),
+            sequence_start(sample),
             embeddings={int(v): queries[int(v) - 1] for v in present},
         )
         ids = self.runtime_tracker.associate(frame)
         relabelled = relabel(pano_inst, values, ids)
         result['pano_inst'] = torch.as_tensor(relabelled, device=result['pano_inst'].device)
+        # A fused instance (id query + 1 before the relabelling) is a track where it got an id > 0.
+        track_of = dict(zip(values.tolist(), ids.tolist()))
+        query = result['inst_query_idx']
+        track_ids = torch.as_tensor([track_of.get(q + 1, 0) for q in query.tolist()], dtype=torch.long)
+        keep = (track_ids > 0).nonzero().squeeze(1)
+        rows = keep.to(query.device)
+        result['tracks'] = track_predictions(
+            track_ids[keep],
+            result['inst_scores'][rows],
+            result['inst_labels'][rows],
+            result['inst_boxes'][rows],
+        )
+        result['encoder'] = out.encoder
         return result
 
     def _loss_clips_contrastive(self, imgs: Tensor, clips: list) -> dict:

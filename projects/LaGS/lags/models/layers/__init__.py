@@ -1,14 +1,26 @@
 from .coarse_stream_layer import LaGSCoarseStreamLayer
 from .cotr_voxel_layer import LaGSCOTRVoxelLayer
 from .fine_stream_layer import LaGSFineStreamLayer
-from .fourier_positional_encoding import LaGSFourierPositionalEncoding, fourier_features
 from .hierarchical_gaussian_layer import LAYER_OPS, LaGSHierarchicalGaussianLayer
 from .hierarchical_gaussian_transformer import LaGSHierarchicalGaussianTransformer
-from .keypoint_sine_encoding import LaGSKeypointSineEncoding, interleaved_sine_3d
 from .multi_stream_serialized_attention import LaGSMultiStreamSMSA
 from .multiview_deformable_cross_attention import LaGSMultiViewDeformableCrossAttention, project_keypoints
-from .multiview_image_sine_encoding import LaGSMultiViewSineEncoding, image_padding_mask
-from .perspective_ray_encoding import LaGSPerspectiveRayEncoding
+from .positional_encodings import (
+    CameraRayEncoding,
+    LaGSFourierPositionalEncoding,
+    LaGSKeypointSineEncoding,
+    LaGSMultiViewSineEmbedding,
+    LaGSMultiViewSineEncoding,
+    LaGSPerspectiveRayEncoding,
+    LaGSPETRPositionEmbedding3D,
+    fourier_features,
+    image_padding_mask,
+    multiview_sine_features,
+    ray_depths,
+    ray_points,
+    sine_encoding,
+    sine_waves,
+)
 from .post_norm_attention import LaGSPostNormAttention
 from .post_norm_ffn import LaGSPostNormFFN
 from .query_mlp import LaGSQueryMLP
@@ -34,13 +46,20 @@ __all__ = [
     'LaGSHierarchicalGaussianLayer',
     'LaGSHierarchicalGaussianTransformer',
     'LaGSKeypointSineEncoding',
-    'interleaved_sine_3d',
     'LaGSMultiStreamSMSA',
     'LaGSMultiViewDeformableCrossAttention',
     'project_keypoints',
     'LaGSMultiViewSineEncoding',
     'image_padding_mask',
     'LaGSPerspectiveRayEncoding',
+    'CameraRayEncoding',
+    'LaGSMultiViewSineEmbedding',
+    'LaGSPETRPositionEmbedding3D',
+    'multiview_sine_features',
+    'ray_depths',
+    'ray_points',
+    'sine_encoding',
+    'sine_waves',
     'LaGSPostNormAttention',
     'LaGSPostNormFFN',
     'LaGSQueryMLP',

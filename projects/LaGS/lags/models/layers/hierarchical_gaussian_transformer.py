@@ -10,10 +10,13 @@ from mmengine.model import BaseModule
 from torch import Tensor, nn
 
 from .hierarchical_gaussian_layer import LaGSHierarchicalGaussianLayer
-from .keypoint_sine_encoding import LaGSKeypointSineEncoding
 from .multiview_deformable_cross_attention import project_keypoints
-from .multiview_image_sine_encoding import LaGSMultiViewSineEncoding, image_padding_mask
-from .perspective_ray_encoding import LaGSPerspectiveRayEncoding
+from .positional_encodings import (
+    LaGSKeypointSineEncoding,
+    LaGSMultiViewSineEncoding,
+    LaGSPerspectiveRayEncoding,
+    image_padding_mask,
+)
 
 #: Released voxel range (x_min, y_min, z_min, x_max, y_max, z_max), metres.
 RELEASED_POINT_RANGE = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)

@@ -11,7 +11,7 @@ from mmengine.model import BaseModule
 from torch import Tensor, nn
 
 from ...ops.serialize import serialize
-from ...ops.sliding_window_attention import sliding_window_attention
+from ...ops.window_attention import sliding_window_attention
 
 
 @MODELS.register_module()

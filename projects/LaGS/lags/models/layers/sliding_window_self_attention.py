@@ -7,7 +7,7 @@ from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor, nn
 
-from ...ops.sliding_window_attention import sliding_window_attention
+from ...ops.window_attention import sliding_window_attention
 
 
 @MODELS.register_module()

@@ -43,6 +43,7 @@ from torch import Tensor
 
 from ...structures import NO_GT, PanopticClasses
 from ..task_modules.box_coder_3d import BOX_CODE_SIZE, encode_boxes_3d
+from ..utils.sample_meta import gravity_centre_boxes
 
 #: Dense GT fields a data sample must carry (``LaGSLoadOccPanopticGT`` + ``LaGSPackOccInputs``).
 GT_FIELDS = ('gt_pano_sem', 'gt_pano_inst', 'mask_camera')
@@ -60,16 +61,6 @@ class LaGSCriterionResult:
 
     losses: dict[str, Tensor]
     assigned_ids: list[Tensor]
-
-
-def _boxes_tensor(boxes) -> Tensor:
-    """(M, 9) [x, y, z (gravity centre), l, w, h, yaw, vx, vy] from a Tensor or mmdet3d boxes."""
-    if hasattr(boxes, 'gravity_center'):  # mmdet3d BaseInstance3DBoxes store the bottom centre
-        t = boxes.tensor
-        if t.shape[1] < 9:
-            raise ValueError(f'gt_bboxes_3d needs velocity (box_dim 9), got box_dim {t.shape[1]}')
-        return torch.cat([boxes.gravity_center, t[:, 3:9]], dim=1)
-    return boxes
 
 
 @MODELS.register_module()
@@ -182,7 +173,7 @@ class LaGSPanopticCriterion(BaseModule):
         sem_vis, inst_vis = sem[vis_idx], inst[vis_idx]
 
         gt_inst = sample.gt_instances_3d
-        boxes = _boxes_tensor(gt_inst.bboxes_3d).to(device).float()
+        boxes = gravity_centre_boxes(gt_inst.bboxes_3d).to(device).float()
         box_labels = gt_inst.labels_3d.to(device).long()
         box_ids = gt_inst.instance_ids.to(device).long()
         if boxes.dim() != 2 or boxes.shape[1] != 9 or not (len(boxes) == len(box_labels) == len(box_ids)):

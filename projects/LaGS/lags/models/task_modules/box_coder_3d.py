@@ -1,4 +1,5 @@
-"""Box encoding shared by the decoder's box head and its targets (decoder stage 14)."""
+"""This package's box code: the decoder's box outputs and targets, the refiner loss (decoder stage
+14). The released heads' code is :mod:`.released_box_coder`."""
 
 from __future__ import annotations
 

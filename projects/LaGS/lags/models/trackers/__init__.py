@@ -1,3 +1,6 @@
+"""Stateful trackers: the runtime tracker of tracking by attention and the association baselines
+(the neural heads they read are in :mod:`..tracking_heads`, the track state in :mod:`lags.structures`)."""
+
 from .associators import (
     ASSOCIATORS,
     AssocFrame,
@@ -8,13 +11,13 @@ from .associators import (
     LaGSMinVISAssociator,
     LaGSPerFrameAssociator,
 )
-from .ego_motion import relative_pose, transform_points
-from .pf_track_refiner import PFTrackRefiner
-from .pf_track_refiner_loss import PFTrackRefinerLoss
-from .pf_track_st_reasoner import PFTrackSTReasoner, STReasonerOutput, time_stamp_encoding
-from .released_box_code import boxes_to_released_code, released_code_to_boxes
-from .runtime_tracker import LaGSRuntimeTracker, LaGSTrackBoxes, LaGSTrackerOutput, LaGSTrackFrame
-from .track_instances import LaGSTrackInstances
+from .runtime_tracker import (
+    LaGSRuntimeTracker,
+    LaGSTrackBoxes,
+    LaGSTrackerOutput,
+    LaGSTrackFrame,
+    instances_from_decoded,
+)
 
 __all__ = [
     'ASSOCIATORS',
@@ -28,15 +31,6 @@ __all__ = [
     'LaGSRuntimeTracker',
     'LaGSTrackBoxes',
     'LaGSTrackFrame',
-    'LaGSTrackInstances',
     'LaGSTrackerOutput',
-    'PFTrackRefiner',
-    'PFTrackRefinerLoss',
-    'PFTrackSTReasoner',
-    'STReasonerOutput',
-    'boxes_to_released_code',
-    'released_code_to_boxes',
-    'time_stamp_encoding',
-    'relative_pose',
-    'transform_points',
+    'instances_from_decoded',
 ]

@@ -44,8 +44,10 @@ from mmdet3d.registry import MODELS
 from torch import Tensor
 
 from ...structures import GridSpec
-from .ego_motion import relative_pose, transform_points
-from .track_instances import UNBORN_ID, LaGSTrackInstances
+from ...structures.ego_motion import relative_pose, transform_points
+from ...structures.track_instances import UNBORN_ID, LaGSTrackInstances
+from ...structures.tracker_state import TrackerStateMixin
+from ..task_modules.box_coder_3d import decode_boxes_3d
 
 
 class LaGSTrackFrame(NamedTuple):
@@ -116,8 +118,55 @@ def _rows(mask: Tensor, like: Tensor) -> Tensor:
     return mask.view(-1, *([1] * (like.dim() - 1)))
 
 
+def instances_from_decoded(
+    decoded: dict,
+    tracks: LaGSTrackInstances | None,
+    num_history: int = 3,
+    num_future: int = 8,
+) -> LaGSTrackInstances:
+    """The decoded queries of a batch-1 frame as track instances, propagated tracks first (the
+    decoder's box codes decoded into metric boxes).
+
+    Args:
+        decoded: ``TrackOccDecoder.forward``'s result for one sample: ``inst_queries`` (1, Q, C),
+            ``inst_ref_points`` (1, Q, 3), ``num_track_queries`` Q_t and the last layer's
+            ``inst_boxes`` (1, Q, 10) codes and ``inst_cls_logits`` (1, Q, K).
+        tracks: the Q_t tracks that were propagated into the decoder (None: none); they keep
+            their ids, ages and buffers and take the decoded query, box and logits (the head's
+            outputs of this frame; the runtime tracker decides what the tracks carry on).
+        num_history / num_future: buffer sizes of the fresh detections (PF-Track: 3 / 8).
+    """
+    num_tracks = decoded['num_track_queries']
+    query, ref = decoded['inst_queries'][0], decoded['inst_ref_points'][0]
+    last = decoded['layers'][-1]
+    boxes = decode_boxes_3d(last['inst_boxes'][0].float())
+    logits = last['inst_cls_logits'][0].float()
+    dets = LaGSTrackInstances.from_detections(
+        query[num_tracks:],
+        ref[num_tracks:],
+        boxes[num_tracks:],
+        logits[num_tracks:],
+        num_history,
+        num_future,
+    )
+    if tracks is None:
+        return dets
+    if len(tracks) != num_tracks:
+        raise ValueError(
+            f'{len(tracks)} tracks were propagated but the decoder has {num_tracks} track queries'
+        )
+    decoded_tracks = tracks.replace(
+        query=query[:num_tracks],
+        ref_points=ref[:num_tracks],
+        boxes=boxes[:num_tracks],
+        cls_logits=logits[:num_tracks],
+        scores=logits[:num_tracks].sigmoid().amax(-1),
+    )
+    return LaGSTrackInstances.cat([decoded_tracks, dets])
+
+
 @MODELS.register_module()
-class LaGSRuntimeTracker:
+class LaGSRuntimeTracker(TrackerStateMixin):
     """Track life cycle and propagation for one sample (see the module docstring for the protocol).
 
     Args:
@@ -199,6 +248,9 @@ class LaGSRuntimeTracker:
         self.reset()
 
     # ------------------------------------------------------------------ state
+    #: What the tracker carries between frames (``get_state`` / ``set_state``); the rest is config.
+    state_attrs = ('tracks', 'next_id', 'frame_pose', 'frame_timestamp', 'awaiting_update')
+
     def reset(self) -> None:
         """Starts a new sequence: no tracks, ids restart at ``first_id``."""
         self.tracks: LaGSTrackInstances | None = None  # tracks as propagated into the current frame

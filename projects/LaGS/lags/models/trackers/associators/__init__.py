@@ -2,7 +2,7 @@
 
 from .ab3dmot import ConstantVelocityKalman, LaGSAB3DMOTAssociator, box_iou_3d, fit_box
 from .base import AssocFrame, LaGSAssociator, instances_from_panoptic, match, relabel
-from .ctvis import CTVISEmbedHead, LaGSCTVISAssociator
+from .ctvis import LaGSCTVISAssociator
 from .lca import LaGSLCAAssociator, mask_iou, warp_masks
 from .minvis import LaGSMinVISAssociator, cosine_similarity
 from .perframe import LaGSPerFrameAssociator
@@ -19,7 +19,6 @@ ASSOCIATORS = dict(
 __all__ = [
     'ASSOCIATORS',
     'AssocFrame',
-    'CTVISEmbedHead',
     'ConstantVelocityKalman',
     'LaGSAB3DMOTAssociator',
     'LaGSAssociator',

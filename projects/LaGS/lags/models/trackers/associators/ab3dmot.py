@@ -224,6 +224,8 @@ class LaGSAB3DMOTAssociator(LaGSAssociator):
         )
         super().__init__(grid)
 
+    state_attrs = (*LaGSAssociator.state_attrs, 'tracks', 'frame_count')
+
     def reset(self) -> None:
         self.tracks: list[dict] = []  # dict(id, kf, label, hits, misses)
         self.frame_count = 0

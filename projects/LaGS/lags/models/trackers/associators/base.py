@@ -19,6 +19,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from ....structures import GridSpec
+from ....structures.tracker_state import TrackerStateMixin
 
 #: Cost given to forbidden pairs (below threshold, other class) before the Hungarian solve; any
 #: finite value above every admissible cost works, the pairs are rejected after the solve anyway.
@@ -92,8 +93,9 @@ def transform(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return points @ pose[:3, :3].T + pose[:3, 3]
 
 
-class LaGSAssociator:
-    """Base class: id bookkeeping and the ``reset`` / ``associate`` protocol.
+class LaGSAssociator(TrackerStateMixin):
+    """Base class: id bookkeeping and the ``reset`` / ``associate`` / ``get_state`` / ``set_state``
+    protocol (a subclass adds what its ``reset`` sets to ``state_attrs``).
 
     Args:
         grid: the voxel grid (``GridSpec`` or its config dict); the detector passes its own.
@@ -101,6 +103,8 @@ class LaGSAssociator:
 
     #: True when the method compensates ego motion (the hand tests check these keep static ids).
     compensates_ego_motion = False
+    #: What the associator carries between frames (``get_state`` / ``set_state``).
+    state_attrs = ('next_id',)
 
     def __init__(self, grid: GridSpec | Mapping) -> None:
         self.grid = GridSpec.coerce(grid)

@@ -3,16 +3,14 @@
 As MinVIS (Hungarian on cosine similarity, a threshold below which a track starts), but against a
 memory bank: each track keeps the momentum average of its embeddings, ``bank = m * bank + (1 - m)
 * new``, and survives ``max_age`` unmatched frames. The embeddings are learned contrastively on
-clips (:class:`~lags.models.losses.CTVISContrastiveLoss`: same GT id positive, others negative).
+clips (:class:`~lags.models.losses.CTVISContrastiveLoss`: same GT id positive, others negative) on
+the output of :class:`~lags.models.tracking_heads.CTVISEmbedHead`.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from mmdet.models.layers import MLP
 from mmdet3d.registry import MODELS
-from mmengine.model import BaseModule
-from torch import Tensor
 
 from ...losses.ctvis_contrastive_loss import CTVISContrastiveLoss  # noqa: F401  (registers the loss)
 from .minvis import LaGSMinVISAssociator
@@ -40,24 +38,3 @@ class LaGSCTVISAssociator(LaGSMinVISAssociator):
 
     def _update_embedding(self, old: np.ndarray, new: np.ndarray) -> np.ndarray:
         return self.momentum * old + (1.0 - self.momentum) * new
-
-
-@MODELS.register_module()
-class CTVISEmbedHead(BaseModule):
-    """The association-embedding head CTVIS trains contrastively: an MLP on the decoded queries.
-
-    Args:
-        embed_dims: C of the decoder's instance queries (the detector fills it in).
-        hidden_dims / out_dims: widths of the hidden and the output layer.
-        num_layers: linear layers of the MLP (ReLU between them).
-    """
-
-    def __init__(
-        self, embed_dims: int, hidden_dims: int = 256, out_dims: int = 256, num_layers: int = 2, init_cfg=None
-    ) -> None:
-        super().__init__(init_cfg=init_cfg)
-        self.mlp = MLP(embed_dims, hidden_dims, out_dims, num_layers)
-
-    def forward(self, queries: Tensor) -> Tensor:
-        """(..., C) decoded queries -> (..., out_dims) association embeddings."""
-        return self.mlp(queries)

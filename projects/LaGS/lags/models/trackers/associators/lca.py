@@ -61,6 +61,8 @@ class LaGSLCAAssociator(LaGSAssociator):
         self.compensates_ego_motion = self.compensate
         super().__init__(grid)
 
+    state_attrs = (*LaGSAssociator.state_attrs, 'prev')
+
     def reset(self) -> None:
         self.prev = None  # (masks, labels, ids, pose) of the previous frame
 

@@ -44,6 +44,8 @@ class LaGSMinVISAssociator(LaGSAssociator):
         self.sim_thr, self.max_age, self.same_class = float(sim_thr), int(max_age), bool(same_class)
         super().__init__(grid)
 
+    state_attrs = (*LaGSAssociator.state_attrs, 'tracks')
+
     def reset(self) -> None:
         # id -> dict(embed (C,), label, age: frames since last matched)
         self.tracks: dict[int, dict] = {}
