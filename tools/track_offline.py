@@ -33,7 +33,7 @@ from mmdet3d.registry import MODELS
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 from eval_predictions import checked_infos
 
-from lags.evaluation.functional import PredictionFileError, load_prediction, prediction_path
+from lags.evaluation.functional import load_prediction, prediction_path
 from lags.evaluation.functional.prediction_io import LAYOUTS, from_official_ids, save_prediction
 from lags.models.trackers.associators import ASSOCIATORS, instances_from_panoptic, relabel
 from lags.structures import GridSpec
@@ -43,22 +43,8 @@ OBJ_IDS_KEY = 'obj_idxes'
 OBJ_EMBED_KEY = 'obj_embeddings'
 #: Methods that compare embeddings.
 EMBEDDING_METHODS = ('minvis', 'ctvis')
-#: What each layout stores for "no instance" (``load_prediction`` returns 0 for it in both).
-NO_INSTANCE = {'ours': 0, 'official': -1}
 #: Track ids are relabelled in this type: a file's own type (uint8, int16...) could wrap new ids.
 ID_DTYPE = np.int64
-
-
-def check_instance_ids(inst: np.ndarray, path: Path, layout: str) -> None:
-    """Refuses negative instance ids (as read: "no instance" is 0 whatever the layout), which would
-    otherwise pass as "no instance"."""
-    negative = inst < 0
-    if negative.any():
-        raise PredictionFileError(
-            f'prediction file {path}: pano_inst holds negative ids {np.unique(inst[negative])[:5].tolist()} '
-            f'({int(negative.sum())} voxels); layout {layout!r} marks no instance with '
-            f'{NO_INSTANCE.get(layout, 0)} and instances with ids > 0: fix the writer or the --layout'
-        )
 
 
 def narrowest_lossless(ids: np.ndarray, dtype: np.dtype) -> np.ndarray:
@@ -139,9 +125,8 @@ def track(
     for _, scene in itertools.groupby(infos, key=lambda i: str(i[scene_key])):
         for index, info in enumerate(scene):
             src = prediction_path(pred_dir, info[scene_key], info['token'])
-            # the grid's shape: a wrong one names the file, the layout and both shapes
+            # the reader refuses a wrong grid shape (file, layout, both shapes) and negative ids
             sem, inst = load_prediction(src, grid_shape, layout=layout)
-            check_instance_ids(inst, src, layout)
             embeddings = load_embeddings(src, layout)
             if method in EMBEDDING_METHODS and embeddings is None:
                 raise KeyError(f'{src} has no {OBJ_IDS_KEY} / {OBJ_EMBED_KEY}: {method} needs embeddings')

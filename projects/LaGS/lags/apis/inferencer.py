@@ -48,6 +48,7 @@ from ..engine.checkpoint import (
     partial_load_policy,
 )
 from ..evaluation.functional.prediction_io import prediction_path, save_prediction
+from ..models.utils.sample_meta import grid_pose
 from ..structures.predictions import GAUSSIAN_FIELDS
 from .frames import FrameError, frame_from_info, sequence_flag, validate_frame
 
@@ -356,7 +357,7 @@ class LaGSInferencer(BaseInferencer):
             timestamp=info['timestamp'],
             sequence_start=start,
             grid_frame=sample.metainfo.get('grid_frame'),
-            grid2global=np.asarray(sample.metainfo.get('grid2global')),
+            grid2global=grid_pose(sample).numpy(),
             latency_s=latency,
         )
         if return_gaussians:

@@ -190,7 +190,8 @@ def load_prediction(
         PredictionFileError: naming the file, when it is missing, not a readable .npz, lacks a key,
             holds non-integer data, has a marker of another layout, or has the wrong shape (the
             message gives the layout, the expected and the found shape); an ``'official'`` file
-            with ids below -1, or with no -1 at all but zeros (0 used for "no instance").
+            with ids below -1, or with no -1 at all but zeros (0 used for "no instance"); an
+            ``'ours'`` file with negative ids.
     """
     axes = _layout_axes(layout)
     expected = None if shape is None else stored_shape(shape, layout)
@@ -252,6 +253,17 @@ def load_prediction(
                 "'ours' without its marker?)"
             )
         arrays[1] = from_official_ids(inst)
+    else:
+        negative = arrays[1] < NO_INSTANCE
+        if negative.any():
+            # our layout marks no instance with 0: a negative id would pass as 'no instance' (or, in
+            # a tracker, as a fresh id) and be scored as something it is not
+            raise PredictionFileError(
+                f'prediction file {path}: {PRED_INST_KEY} holds negative ids '
+                f'{np.unique(arrays[1][negative])[:5].tolist()} ({int(negative.sum())} voxels); layout '
+                f'{layout!r} marks no instance with {NO_INSTANCE} and instances with ids > 0: fix the '
+                'writer or the --layout'
+            )
     to_grid = [axes.index(axis) for axis in GRID_AXES]  # stored axis of each grid axis
     if to_grid != list(range(len(axes))):
         arrays = [np.ascontiguousarray(array.transpose(to_grid)) for array in arrays]
