@@ -142,7 +142,14 @@ class Bench:
 
         self.device = torch.device(args.device)
         self.inp = _inputs(args, self.device)
-        head = dict(type='LaGSDepthHead', mid_channels=8, context_channels=args.channels, num_blocks=0)
+        # The lifting alone is timed (depth and context are inputs): a tiny released depth head.
+        head = dict(
+            type='CameraAwareDepthNet',
+            mid_channels=8,
+            context_channels=args.channels,
+            num_blocks=0,
+            with_aspp=False,
+        )
         # The paper's Occ3D-nuScenes grid (200 x 200 x 16 voxels of 0.4 m).
         grid = dict(range=(-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), voxel_size=(0.4, 0.4, 0.4))
         self.vt = LSSViewTransformer(

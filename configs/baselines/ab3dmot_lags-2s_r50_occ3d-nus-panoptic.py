@@ -6,6 +6,7 @@ _base_ = ['../lags/lags-2s_r50_8xb1-12e_occ3d-nus-panoptic-stage1.py']
 
 load_from = 'work_dirs/lags-2s_r50_8xb1-12e_occ3d-nus-panoptic-stage1/epoch_12.pth'
 model = dict(
+    type='LaGSAssociationTracker',
     tracker=dict(type='LaGSAB3DMOTAssociator', match_thr=0.01, use_giou=False, min_hits=1, max_age=2),
     encoder={{_base_.seeded_test_sampling}},
 )

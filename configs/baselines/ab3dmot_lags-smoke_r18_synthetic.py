@@ -4,6 +4,7 @@ _base_ = ['../lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py']
 
 load_from = 'work_dirs/demo/stage1/epoch_36.pth'
 model = dict(
+    type='LaGSAssociationTracker',
     tracker=dict(type='LaGSAB3DMOTAssociator', match_thr=0.01, use_giou=False, min_hits=1, max_age=2),
     encoder={{_base_.seeded_test_sampling}},
 )

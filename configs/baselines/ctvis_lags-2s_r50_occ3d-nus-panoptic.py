@@ -6,6 +6,7 @@ _base_ = ['../lags/lags-2s_r50_8xb1-12e_occ3d-nus-panoptic-stage1.py']
 
 load_from = 'work_dirs/lags-2s_r50_8xb1-12e_occ3d-nus-panoptic-stage1/epoch_12.pth'
 model = dict(
+    type='LaGSAssociationTracker',
     tracker=dict(type='LaGSCTVISAssociator', sim_thr=0.85, momentum=0.8, max_age=5),
     encoder={{_base_.seeded_test_sampling}},
 )

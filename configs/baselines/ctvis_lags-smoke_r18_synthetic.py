@@ -4,6 +4,7 @@ _base_ = ['../lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py']
 
 load_from = 'work_dirs/demo/stage1/epoch_36.pth'
 model = dict(
+    type='LaGSAssociationTracker',
     tracker=dict(type='LaGSCTVISAssociator', sim_thr=0.85, momentum=0.8, max_age=5),
     encoder={{_base_.seeded_test_sampling}},
 )

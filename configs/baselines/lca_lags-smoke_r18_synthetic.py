@@ -3,4 +3,8 @@
 _base_ = ['../lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py']
 
 load_from = 'work_dirs/demo/stage1/epoch_36.pth'
-model = dict(tracker=dict(type='LaGSLCAAssociator', iou_thr=0.1), encoder={{_base_.seeded_test_sampling}})
+model = dict(
+    type='LaGSAssociationTracker',
+    tracker=dict(type='LaGSLCAAssociator', iou_thr=0.1),
+    encoder={{_base_.seeded_test_sampling}},
+)

@@ -5,4 +5,8 @@
 _base_ = ['../lags/lags-2s_r50_8xb1-12e_occ3d-nus-panoptic-stage1.py']
 
 load_from = 'work_dirs/lags-2s_r50_8xb1-12e_occ3d-nus-panoptic-stage1/epoch_12.pth'
-model = dict(tracker=dict(type='LaGSPerFrameAssociator'), encoder={{_base_.seeded_test_sampling}})
+model = dict(
+    type='LaGSAssociationTracker',
+    tracker=dict(type='LaGSPerFrameAssociator'),
+    encoder={{_base_.seeded_test_sampling}},
+)

@@ -1,4 +1,16 @@
-# The Per-Frame baseline of the smoke model: the same weights, fresh ids every frame.
-_base_ = ['./lags-smoke_r18_1xb1-2e_synthetic-stage2.py']
+# The Per-Frame baseline of the smoke model on the stage-2 weights: every frame decoded without track
+# queries and merged as a single frame, each instance with a fresh id (LaGSPerFrameAssociator); the
+# refiner of the checkpoint is not used. The model is the smoke stage-2 model without its tracking
+# parts (tests/engine/test_configs.py).
+_base_ = [
+    './lags-smoke_r18_1xb1-36e_synthetic-stage1.py',
+    '../_base_/models/lags_tracking.py',
+]
 
-model = dict(tracker=dict(per_frame=True))
+load_from = 'work_dirs/demo/stage1/epoch_36.pth'
+load_from_partial = dict(allow_missing={{_base_.lags_stage2_new_modules}}, allow_unexpected=('refiner.',))
+model = dict(
+    type='LaGSAssociationTracker',
+    decoder={{_base_.lags_stage2_model.decoder}},
+    tracker=dict(type='LaGSPerFrameAssociator'),
+)

@@ -1,19 +1,25 @@
 # CPU smoke configuration, training stage 2 on 3-frame clips of the synthetic world, initialised
-# from the stage-1 smoke checkpoint (`make demo` passes load_from).
+# from the stage-1 smoke checkpoint (`make demo` passes load_from): the released stage 2
+# (../_base_/models/lags_tracking.py) with the ST-Refiner at the smoke widths.
 _base_ = [
     './lags-smoke_r18_1xb1-36e_synthetic-stage1.py',
     '../_base_/models/lags_tracking.py',
 ]
 
 load_from = 'work_dirs/demo/stage1/epoch_36.pth'
-# Stage 2 starts from the stage-1 checkpoint: only the refiner is new (it starts fresh).
-load_from_partial = dict(allow_missing=('refiner.',))
+# Stage 2 starts from the stage-1 checkpoint: the refiner and the learned instance query features
+# are new (they start fresh).
+load_from_partial = dict(allow_missing={{_base_.lags_stage2_new_modules}})
 model = dict(
+    type='LaGSTracking',
     data_preprocessor=dict(type='LaGSClipDataPreprocessor'),
+    # the released stage 2 learns the instance query features
+    decoder={{_base_.lags_stage2_model.decoder}},
     tracker={{_base_.lags_tracker}},
-    # grid, width and classes come from the model
-    refiner=dict(type='PFTrackRefiner', num_heads=4, ffn_dims=128, pos_num_feats=32),
-    refiner_loss={{_base_.lags_refiner_loss}},
+    # the released ST-Refiner (lags_refiner's depths, heads and FFN) at the smoke widths; grid, width,
+    # classes and box range come from the model
+    refiner=dict(type='PFTrackRefiner', num_heads=4, ffn_dims=128),
+    refiner_loss={{_base_.lags_released_refiner_loss}},
 )
 train_dataloader = dict(dataset={{_base_.clip_train_dataset}})
 max_epochs = 2

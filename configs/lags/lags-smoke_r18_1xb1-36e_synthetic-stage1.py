@@ -1,8 +1,10 @@
-# CPU smoke configuration: every stage of LaGS at small widths, on the synthetic world
-# (`make data`: 40 x 40 x 8 grid of 0.8 m, 6 cameras at 64 x 112). Trains stage 1 on two CPU cores in
-# minutes: `mim train mmdet3d configs/lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py --gpus 0`.
+# CPU smoke configuration: the released architecture (../_base_/models/lags_v99.py, block for block)
+# at small widths, on the synthetic world (`make data`: 40 x 40 x 8 grid of 0.8 m, 6 cameras at
+# 64 x 112). Only sizes differ from the paper model, besides the image backbone (a 3-stage ResNet-18
+# at 16 base channels, one stride-16 level, for the released FPN). Trains stage 1 on two CPU cores
+# in minutes: `mim train mmdet3d configs/lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py --gpus 0`.
 _base_ = [
-    '../_base_/models/lags_compact.py',
+    '../_base_/models/lags_v99.py',
     '../_base_/datasets/synthetic_panoptic.py',
     '../_base_/schedules/adamw_onecycle_12e.py',
     '../_base_/default_runtime.py',
@@ -12,9 +14,15 @@ grid_range = [-16.0, -16.0, -1.0, 16.0, 16.0, 5.4]
 voxel_size = [0.8, 0.8, 0.8]
 embed_dims = 64
 depth_min, depth_max, num_bins = 0.5, 24.5, 24
+pyramid_channels = (16, 32, 48)
+pos_num_feats = 32  # sine channels per axis of every 3-D / image position encoding
+# The release's box range is 1.28 x its grid's xy extent (51.2 m over 40 m; z the grid's): the same
+# ratio here keeps most initial instance reference points ([0, 1] over the box range) on the grid.
+box_range = [-20.48, -20.48, -1.0, 20.48, 20.48, 5.4]
 
 model = dict(
     grid=dict(range=grid_range, voxel_size=voxel_size, frame={{_base_.grid_frame}}),
+    box_range=box_range,
     img_backbone=dict(
         _delete_=True,
         type='mmdet.ResNet',
@@ -27,37 +35,37 @@ model = dict(
         norm_cfg=dict(type='BN', requires_grad=True),
         norm_eval=False,
     ),
-    img_neck=dict(_delete_=True, type='mmdet.FPN', in_channels=[64], out_channels=embed_dims, num_outs=1),
+    img_neck=dict(in_channels=[64], out_channels=embed_dims),
     view_transformer=dict(
         in_channels=embed_dims,
-        depth_head=dict(mid_channels=64, context_channels=32, num_bins=num_bins, num_blocks=1),
+        depth_head=dict(mid_channels=64, context_channels=32, num_blocks=1),
         loss_depth=dict(depth_min=depth_min, depth_max=depth_max, num_bins=num_bins),
         num_bins=num_bins,
         depth_min=depth_min,
         depth_max=depth_max,
     ),
-    voxel_backbone=dict(in_channels=32, num_blocks=(1, 1, 1), channels=(16, 32, 48)),
+    voxel_backbone=dict(in_channels=32, num_blocks=(1, 1, 1), channels=pyramid_channels),
     encoder=dict(
         streams=dict(
-            fine=dict(
-                in_channels=16,
-                num_points=1024,
-                scale_range=(0.1, 1.0),
-                layer=dict(
-                    num_heads=4, window=128, ffn_channels=128, sca_cfg=dict(num_heads=4, num_points=4)
-                ),
-            ),
-            coarse=dict(
-                in_channels=48,
-                num_points=64,
-                scale_range=(0.6, 2.0),
-                layer=dict(num_heads=4, ffn_channels=128),
-            ),
+            fine=dict(in_channels=pyramid_channels[0], num_points=1024, scale_range=(0.1, 1.0)),
+            coarse=dict(in_channels=pyramid_channels[-1], num_points=64, scale_range=(0.6, 2.0)),
         ),
         num_layers=2,
         embed_dims=embed_dims,
-        smsa=dict(num_heads=4, window=128),
-        merge=dict(pyramid_channels=(16, 32, 48), decoder_channels=(embed_dims, 32, 48)),
+        transformer=dict(
+            img_channels=(embed_dims,),
+            num_heads=4,
+            ffn_hidden=128,
+            fine_window=128,
+            num_points=4,
+            smsa=dict(window=128),
+            # position encodings at the decoder's widths (pos_num_feats, MLP 4 x embed_dims); the
+            # camera rays over the lifting's depth range, as released
+            query_pos=dict(num_feats=pos_num_feats),
+            image_pos=dict(num_feats=pos_num_feats, hidden_dims=4 * embed_dims),
+            ray_pos=dict(depth_range=(depth_min, depth_max), hidden_dims=4 * embed_dims),
+        ),
+        merge=dict(pyramid_channels=pyramid_channels, out_channels=embed_dims, predictor_channels=32),
     ),
     decoder=dict(
         num_instance_queries=60,
@@ -68,7 +76,10 @@ model = dict(
         ffn_dims=256,
         deform_heads=4,
         deform_points=4,
-        pos_num_feats=32,
+        pos_num_feats=pos_num_feats,
+        # The release costs the Hungarian matching over every visible voxel (num_match_points=None);
+        # 4096 sampled voxels of the 12800 keep the matching cheap on CPU (the losses still cover
+        # every visible voxel).
         criterion=dict(num_match_points=4096),
     ),
 )

@@ -29,12 +29,12 @@ def offline(inferencer, world) -> list:
     cfg.update(data_root=world + '/', ann_file=VAL_INFOS)
     dataset = DATASETS.build(cfg)
     model = inferencer.model
-    model.runtime_tracker.reset()
+    model.tracker.reset()
     outside = torch.get_rng_state()
     torch.manual_seed(0)
     with torch.no_grad():
         samples = [model.test_step(pseudo_collate([dataset[i]]))[0] for i in range(len(dataset))]
-    model.runtime_tracker.reset()
+    model.tracker.reset()
     torch.set_rng_state(outside)
     return samples
 
@@ -181,11 +181,11 @@ def test_model_failure_mid_frame_restores_the_state(inferencer, frames, online, 
     state = stepper._state
 
     def boom(*args, **kwargs):
-        stepper.model.runtime_tracker.next_id = 10**6  # half-done work that must not survive
+        stepper.model.tracker.next_id = 10**6  # half-done work that must not survive
         raise RuntimeError('boom')
 
     with monkeypatch.context() as patch:
-        patch.setattr(stepper.model, '_forward_frame', boom)
+        patch.setattr(stepper.model, 'forward_frame', boom)
         with pytest.raises(RuntimeError, match='boom'):
             stepper.step(frames[1])
     assert stepper._state is state
@@ -359,13 +359,13 @@ def test_association_baselines_are_served_as_tools_test_runs_them(method, world,
     cfg.update(data_root=world + '/', ann_file=VAL_INFOS)
     dataset = DATASETS.build(cfg)
     model = stepper.model
-    state = model.runtime_tracker.get_state()
+    state = model.tracker.get_state()
     outside = torch.get_rng_state()
     torch.manual_seed(0)
     with torch.no_grad():
         offline = [model.test_step(pseudo_collate([dataset[i]]))[0] for i in range(len(dataset))]
     torch.set_rng_state(outside)
-    model.runtime_tracker.set_state(state)
+    model.tracker.set_state(state)
     assert len(online) == len(offline) == 2 * N
     for got, sample in zip(online, offline):
         np.testing.assert_array_equal(got['pano_inst'], sample.pred_pano_inst.numpy())

@@ -17,6 +17,7 @@ SMALL_MODEL = {
     'model.decoder.num_instance_queries': 10,
     'model.decoder.num_layers': 1,
     'model.encoder.num_layers': 1,
+    'model.encoder.decode_layer': -1,  # the released encoder decodes its second-to-last layer
     'model.encoder.streams.fine.num_points': 256,
 }
 #: Frames per scene: two show tracks carried over, and keep the tests fast.

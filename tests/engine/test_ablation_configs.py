@@ -85,7 +85,7 @@ def test_the_stage1_model_builds(name):
         model = MODELS.build(model_cfg)
     enc_type, fine_points, coarse, enc_layers, dec_layers, _ = EXPECTED[name]
     assert type(model.encoder).__name__ == enc_type
-    transformer = getattr(model.encoder, 'transformer', None)  # the released two-stream transformer
+    transformer = getattr(model.encoder, 'transformer', None)  # LaGS: the released transformer; COTR: none
     layers = model.encoder.layers if transformer is None else transformer.layers
     assert len(layers) == enc_layers and model.decoder.num_layers == dec_layers
     if fine_points is not None:

@@ -67,6 +67,20 @@ def test_allow_missing_prefixes_admit_only_those_modules():
         enforce_checkpoint_fit(checkpoint_fit(model, _state(refiner__weight=(1, 1))), policy, 's1.pth')
 
 
+def test_allow_unexpected_prefixes_ignore_only_those_checkpoint_modules():
+    from lags.engine import CheckpointMismatchError
+    from lags.engine.checkpoint import PartialLoadPolicy, checkpoint_fit, enforce_checkpoint_fit
+
+    ckpt = _state(linear__weight=(1, 4), refiner__weight=(1, 1), refiner__bias=(1,))
+    policy = PartialLoadPolicy(allow_unexpected=('refiner.',))
+    message = enforce_checkpoint_fit(checkpoint_fit(_state(linear__weight=(1, 4)), ckpt), policy, 's2.pth')
+    assert 'the model does not use (ignored): refiner (2 tensors)' in message
+    with pytest.raises(CheckpointMismatchError, match='unexpected keys'):
+        enforce_checkpoint_fit(
+            checkpoint_fit(_state(refiner__weight=(1, 1)), _state(head__w=(1,))), policy, 'x'
+        )
+
+
 def test_allow_all_logs_what_did_not_fit():
     from lags.engine.checkpoint import PartialLoadPolicy, checkpoint_fit, enforce_checkpoint_fit
 
@@ -82,10 +96,12 @@ def test_partial_load_policy_parses_and_validates_the_config_key():
     assert partial_load_policy(dict(allow_missing=('refiner.',))).allow_missing == ('refiner.',)
     assert partial_load_policy(dict(allow_missing='refiner.')).allow_missing == ('refiner.',)
     assert partial_load_policy(dict(allow_all=True)).allow_all
+    assert partial_load_policy(dict(allow_unexpected='refiner.')).allow_unexpected == ('refiner.',)
     for bad, match in (
         (dict(allow_mising=('x',)), 'unknown key'),
         (dict(allow_missing=[1]), 'allow_missing'),
         (dict(allow_missing=('',)), 'allow_missing'),
+        (dict(allow_unexpected=[1]), 'allow_unexpected'),
         (dict(allow_all='yes'), 'allow_all'),
         ('refiner.', 'None or a dict'),
     ):

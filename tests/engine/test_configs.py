@@ -255,9 +255,7 @@ def _without_test_seeds(encoder: dict) -> dict:
 
 def _without_learned_query_feats(decoder: dict) -> dict:
     decoder = copy.deepcopy(dict(decoder))
-    decoder['released_head'] = {
-        k: v for k, v in decoder['released_head'].items() if k != 'learned_query_feats'
-    }
+    decoder.pop('learned_query_feats', None)
     return decoder
 
 
@@ -279,19 +277,43 @@ def test_stage2_loads_its_own_stage1_checkpoint(path):
     # modules, e.g. the tracker, and the released decoder's learned query features, which
     # load_from_partial lets start fresh), and images are normalised alike.
     for key, value in s1.model.items():
+        if key == 'type':  # a video model (LaGSTracking, LaGSAssociationTracker) subclasses LaGS
+            continue
         if key == 'data_preprocessor':
             value = {k: v for k, v in value.items() if k != 'type'}
             got = {k: v for k, v in cfg.model[key].items() if k != 'type'}
         elif key == 'encoder':
             # the test-time sampling seed (a baseline's seeded_test_sampling) holds no weight
             value, got = (_without_test_seeds(d) for d in (value, cfg.model.get(key)))
-        elif key == 'decoder' and value.get('released_head') is not None:
-            value, got = (_without_learned_query_feats(d) for d in (value, cfg.model.get(key)))
-            if cfg.model.decoder.released_head.get('learned_query_feats'):
+        elif key == 'decoder':
+            got = cfg.model.get(key)
+            # stage 2 may learn the instance query features (the decoder's default), which start fresh
+            if [d.get('learned_query_feats', True) for d in (value, got)] == [False, True]:
+                value, got = (_without_learned_query_feats(d) for d in (value, got))
                 assert 'decoder.head.inst_content.' in cfg.load_from_partial.allow_missing, where
         else:
             got = cfg.model.get(key)
         assert got == value, f'{where}: model.{key} differs from {name}: {got} != {value}'
+
+
+PERFRAME_CONFIGS = [p for p in FULL_CONFIGS if p.endswith('-perframe.py')]
+
+
+@pytest.mark.parametrize('path', PERFRAME_CONFIGS, ids=_rel)
+def test_per_frame_is_its_stage2_model_without_the_tracking_parts(path):
+    """A ``*-perframe.py`` config tests the stage-2 weights of its sibling ``*-stage2.py``: the same
+    single-frame model (every key but the tracking parts), the Per-Frame associator, and a checkpoint
+    fit that ignores only the refiner the weights carry."""
+    stage2 = path.replace('-perframe.py', '-stage2.py')
+    cfg, s2 = Config.fromfile(path), Config.fromfile(stage2)
+    assert cfg.model.type == 'LaGSAssociationTracker' and s2.model.type == 'LaGSTracking'
+    assert cfg.model.tracker == dict(type='LaGSPerFrameAssociator')
+    # frames instead of clips: the preprocessor's type only
+    assert {**cfg.model.data_preprocessor, 'type': 0} == {**s2.model.data_preprocessor, 'type': 0}
+    tracking = {'type', 'tracker', 'refiner', 'refiner_loss', 'data_preprocessor'}
+    for key in (set(cfg.model) | set(s2.model)) - tracking:
+        assert cfg.model.get(key) == s2.model.get(key), f'{_rel(path)}: model.{key} differs from stage 2'
+    assert tuple(cfg.load_from_partial.allow_unexpected) == ('refiner.',)
 
 
 def test_stage1_pairing_sees_a_wrong_checkpoint(tmp_path):
@@ -432,12 +454,13 @@ def test_paper_configs_carry_the_paper_values(path):
     # mmengine's own schedule keys.
     assert cfg.optim_wrapper.optimizer.lr == PAPER_LR, where
     assert cfg.optim_wrapper.optimizer.weight_decay == PAPER_WEIGHT_DECAY, where
-    if cfg.model.get('tracker') is None:
+    stage2 = cfg.model.type == 'LaGSTracking'  # trained on clips (a Per-Frame config tests its weights)
+    if not stage2:
         assert cfg.optim_wrapper.clip_grad.max_norm == PAPER_CLIP, where
     else:  # the release clips gradients in stage 1 only
         assert cfg.optim_wrapper.clip_grad is None, where
     assert cfg.train_cfg.max_epochs == PAPER_EPOCHS, where
-    if cfg.model.get('tracker') is not None:
+    if stage2:
         assert cfg.train_dataloader.dataset.num_frames == PAPER_CLIP_FRAMES, where
     if model['encoder']['type'] == 'COTREncoder':
         return

@@ -26,6 +26,7 @@ from lags.ops.gaussian_splat import (
     splat_with_footprints,
     tight_footprint,
 )
+from lags.ops.splat_io import SplatInputs
 from tests.conftest import REPO_ROOT
 
 from .test_gaussian_splat import GRID_MIN, SHAPE, VOXEL, dense_reference, random_gaussians
@@ -76,9 +77,10 @@ def _triton(brick=None):
                 :2
             ]
         weight_scale = pdf_weight_scale(opacities, scales)
-        return triton_engine.splat_triton(
-            means, precision, weight_scale, features, lo, size, gmin, vsize, grid_shape, cutoff, brick=brick,
-        )[:2]  # fmt: skip
+        inputs = SplatInputs(
+            means, precision, weight_scale, features, lo, size, gmin, vsize, grid_shape, cutoff
+        )
+        return triton_engine.splat_triton(inputs, brick=brick)[:2]
 
     return fn
 
@@ -211,9 +213,9 @@ def test_bf16_features_are_read_as_is_and_accumulated_in_float32(monkeypatch):
     seen = []
     original = triton_engine.splat_triton
 
-    def spy(*args, **kwargs):
-        seen.append(args[3].dtype)
-        return original(*args, **kwargs)
+    def spy(splat_inputs, **kwargs):
+        seen.append(splat_inputs.features.dtype)
+        return original(splat_inputs, **kwargs)
 
     monkeypatch.setattr(triton_engine, 'splat_triton', spy)
     ours = _outputs_and_grads(_triton(), inputs)

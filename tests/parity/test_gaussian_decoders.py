@@ -48,7 +48,6 @@ def _head(stream: str, num_classes: int, **kwargs) -> GaussianDecodingHead:
         feat_channels=EMBED_DIMS,
         num_sem_classes=num_classes,
         scale_range=SCALE_RANGE[stream],
-        decoder='mlp',
         num_hidden_layers=NUM_HIDDEN_LAYERS,
         coord_frame='unit',
         **kwargs,

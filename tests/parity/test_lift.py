@@ -46,8 +46,13 @@ def _vt(fixture: Fixture, **options):
             type='LSSViewTransformer',
             grid=dict(range=(*vmin, *vmax), voxel_size=tuple(cfg['voxel_size']), frame='ego'),
             in_channels=4,
+            # the released depth head at a tiny width: only the lifting is compared here
             depth_head=dict(
-                type='LaGSDepthHead', mid_channels=4, context_channels=cfg['context_channels'], num_blocks=0
+                type='CameraAwareDepthNet',
+                mid_channels=4,
+                context_channels=cfg['context_channels'],
+                num_blocks=0,
+                with_aspp=False,
             ),
             depth_min=cfg['depth_range'][0],
             depth_max=cfg['depth_range'][1],

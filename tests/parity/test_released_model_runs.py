@@ -63,7 +63,10 @@ def test_the_small_model_has_the_released_blocks(model):
     assert type(model.encoder.transformer).__name__ == 'LaGSHierarchicalGaussianTransformer'
     assert type(model.encoder.merge).__name__ == 'LaGSVoxelAggregateFuse'
     assert type(model.decoder.head).__name__ == 'LaGSDualStreamTrackingHead'
-    assert model.refiner.variant == 'released' and model.panoptic_fusion_head.merge_mode == 'joint'
+    assert model.refiner.enabled and sorted({k.split('.')[0] for k in model.refiner.state_dict()}) == [
+        'reasoner'
+    ]
+    assert model.panoptic_fusion_head.merge_mode == 'joint'
 
 
 def test_clip_training_reaches_every_released_block(model):
@@ -85,7 +88,7 @@ def test_clip_training_reaches_every_released_block(model):
 
 def test_sequential_tracking_inference_runs_the_released_refiner(model):
     model.eval()
-    tracker, fusion = model.runtime_tracker, model.panoptic_fusion_head
+    tracker, fusion = model.tracker, model.panoptic_fusion_head
     names = ('birth_score_thr', 'output_score_thr', 'track_score_thr', 'record_score_thr')
     saved = [getattr(tracker, n) for n in names], fusion.score_thr
     # Random weights give arbitrary scores: every slot is recorded, born and reported, so that the

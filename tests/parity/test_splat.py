@@ -33,7 +33,8 @@ STAGE = 'splat'
 TOLERANCES = {torch.float64: (1e-10, 1e-13), torch.float32: (0.0, 1e-5)}
 #: The fixture's volume outputs -> our SplatStats / output names.
 VOLUMES = ('features', 'features_ungated', 'occupancy', 'density', 'prob_sum')
-PAPER_MODELS = ('lags_v99.py', 'lags_compact.py')  # paper (and R50 by inheritance) and smoke
+#: Under configs/: the paper model (and R50 by inheritance) and the smoke model.
+PAPER_MODELS = ('_base_/models/lags_v99.py', 'lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py')
 
 
 @pytest.fixture(scope='module')
@@ -277,7 +278,7 @@ def test_bf16_feature_sums_are_not_emulated(fixture):
 @pytest.mark.parametrize('name', PAPER_MODELS)
 def test_model_configs_splat_like_the_release(fixture, name):
     """The paper configs' (and the smoke model's) splatter options are the sidecar's."""
-    cfg = Config.fromfile(osp.join(REPO_ROOT, 'configs', '_base_', 'models', name))
+    cfg = Config.fromfile(osp.join(REPO_ROOT, 'configs', name))
     splatter = cfg.model.encoder.splatter
     for key, value in options(fixture).items():
         assert splatter.get(key, 'absent') == value, (name, key)

@@ -1,5 +1,6 @@
-"""Parity of PFTrackSTReasoner / PFTrackRefiner(variant='released') (converted ``st_reasoner.``
-weights) with the official ST-Refiner fixture (5 tracks, history 3, future 8)."""
+"""Parity of PFTrackRefiner, the released ST-Refiner (converted ``st_reasoner.`` weights), with the
+official fixture (5 tracks, history 3, future 8): its reasoning on the fixture's tensors and its
+track-instance entry point."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import torch
 from mmdet3d.registry import MODELS
 
 import lags  # noqa: F401  (registration)
-from lags.models.task_modules import released_code_to_boxes
+from lags.models.task_modules import RELEASED_CODE_SIZE, released_code_to_boxes
 from lags.release import ReleasedKeyError
 from lags.release.st_reasoner import convert_st_reasoner
 from lags.structures import GridSpec, LaGSTrackInstances
@@ -28,24 +29,26 @@ def _check_mask(fixture: Fixture, name: str, ours: torch.Tensor) -> None:
     assert ref.dtype == torch.bool and torch.equal(ours, ref), f'{STAGE}:{name} differs'
 
 
-def _reasoner_cfg(fixture: Fixture, num_classes: int | None = None) -> dict:
+def _refiner_cfg(fixture: Fixture, num_classes: int | None = None) -> dict:
     cfg = fixture.sidecar['config']
+    # the released box code is the only one the box branch regresses
+    assert cfg['code_size'] == RELEASED_CODE_SIZE, cfg['code_size']
     return dict(
-        type='PFTrackSTReasoner',
+        type='PFTrackRefiner',
+        grid=GRID,
         embed_dims=cfg['embed_dims'],
         num_history=cfg['hist_len'],
         num_future=cfg['fut_len'],
         num_classes=cfg['num_classes'] if num_classes is None else num_classes,
-        code_size=cfg['code_size'],
         num_reg_fcs=cfg['num_reg_fcs'],
         pc_range=cfg['pc_range'],
     )
 
 
 def _build(fixture: Fixture, dtype: torch.dtype) -> torch.nn.Module:
-    model = MODELS.build(_reasoner_cfg(fixture))
+    model = MODELS.build(_refiner_cfg(fixture))
     state = official_state(fixture.prefixes, seed=fixture.seed)
-    model.load_state_dict(convert_st_reasoner(state, prefix=''), strict=True)
+    model.load_state_dict(convert_st_reasoner(state), strict=True)
     return model.to(dtype).eval()
 
 
@@ -71,7 +74,7 @@ def test_st_reasoner_matches_fixture(dtype):
     model = _build(fixture, dtype)
     inputs = _shifted(fixture, dtype)
     with torch.no_grad():
-        out = model(**inputs)
+        out = model.reason(**inputs)
     assert out.refined.all()  # the newest slot is always filled after the shift
     ours = {
         'ts_pe_hist': out.history_time_pos,
@@ -107,27 +110,12 @@ def test_frame_shift_bookkeeping_matches_fixture():
 
 @pytest.mark.parametrize('dtype', [torch.float64, torch.float32], ids=['fp64', 'fp32'])
 def test_released_refiner_on_track_instances_matches_fixture(dtype):
-    """The registered entry point: the fixture's tracks as LaGSTrackInstances (reference points in
-    the grid frame), converted with the default ``reasoner.`` prefix."""
+    """The detector's entry point: the fixture's tracks as LaGSTrackInstances (reference points in
+    the grid frame), as the paper configs build the refiner (configs/_base_/models/lags_tracking.py)."""
     fixture = Fixture(STAGE)
     rtol, atol_scale = TOLERANCES[dtype]
-    cfg = _reasoner_cfg(fixture)
-    refiner = MODELS.build(
-        dict(
-            type='PFTrackRefiner',
-            variant='released',
-            grid=GRID,
-            embed_dims=cfg['embed_dims'],
-            num_heads=8,
-            ffn_dims=1024,
-            num_history=cfg['num_history'],
-            num_future=cfg['num_future'],
-            num_classes=cfg['num_classes'],
-            num_reg_fcs=cfg['num_reg_fcs'],
-            dropout=0.0,
-            pc_range=cfg['pc_range'],
-        )
-    )
+    cfg = _refiner_cfg(fixture)
+    refiner = MODELS.build(dict(cfg, num_heads=8, ffn_dims=1024, dropout=0.0))
     state = official_state(fixture.prefixes, seed=fixture.seed)
     refiner.load_state_dict(convert_st_reasoner(state), strict=True)
     refiner = refiner.to(dtype).eval()
@@ -173,8 +161,8 @@ def test_released_refiner_on_track_instances_matches_fixture(dtype):
 def test_converter_rejects_unknown_and_maps_every_key():
     fixture = Fixture(STAGE)
     state = official_state(fixture.prefixes, seed=fixture.seed)
-    model = MODELS.build(_reasoner_cfg(fixture))
-    assert set(convert_st_reasoner(state, prefix='')) == set(model.state_dict())
+    model = MODELS.build(_refiner_cfg(fixture))
+    assert set(convert_st_reasoner(state)) == set(model.state_dict())
     with pytest.raises(ReleasedKeyError, match='track_cls.9.weight'):
         convert_st_reasoner({**state, 'track_cls.9.weight': torch.zeros(1)})
 
@@ -184,10 +172,8 @@ def test_param_count_matches_manifest(name):
     manifest = load_manifest(name)
     dataset = EXPERIMENTS[name][1]
     fixture = Fixture(STAGE)
-    model = MODELS.build(_reasoner_cfg(fixture, num_classes=10 if dataset == 'nus' else 3))
+    model = MODELS.build(_refiner_cfg(fixture, num_classes=10 if dataset == 'nus' else 3))
     ours = sum(p.numel() for p in model.parameters())
     assert ours == block_param_count(manifest, PREFIX), name
     # and strict loading of that manifest's keys and shapes
-    model.load_state_dict(
-        convert_st_reasoner(official_state([PREFIX], seed='B', manifest=manifest), prefix='')
-    )
+    model.load_state_dict(convert_st_reasoner(official_state([PREFIX], seed='B', manifest=manifest)))

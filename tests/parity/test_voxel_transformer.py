@@ -167,7 +167,7 @@ NUM_CLASSES = {'nus': 18, 'waymo': 16}
 
 def released_encoder_cfg(backbone: str, dataset: str) -> dict:
     """The released encoder (README "Configuration per block") as a LatentGaussianEncoder config."""
-    head = dict(decoder='mlp', num_hidden_layers=2)
+    head = dict(num_hidden_layers=2)
     transformer = dict(CONFIGS[backbone])
     return dict(
         type='LatentGaussianEncoder',

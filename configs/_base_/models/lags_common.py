@@ -4,7 +4,7 @@
 # It does not build on its own: the blocks (image neck, depth head, stream layers, merge, matching
 # costs) are a variant's, stated as deltas in
 #   ./lags_v99.py      the released architecture, block for block (paper configs; ./lags_r50.py on it)
-#   ./lags_compact.py  this package's compact blocks (the CPU smoke model's base)
+# (the CPU smoke model, configs/lags/lags-smoke_*, is ./lags_v99.py at small widths).
 # `model.grid` is the one description of the voxel grid: the detector hands it to every stage.
 grid_range = [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4]
 voxel_size = [0.4, 0.4, 0.4]
@@ -130,17 +130,6 @@ model = dict(
         stuff_mask_thr=0.5,
         overlap_thr=0.0,  # released: drops only queries that paint nothing (no 0.8-style filter)
     ),
-)
-
-# This package's fine-stream layer (sliding-window self-attention, deformable image cross-attention,
-# FFN 512) at the paper's widths: the compact model's fine stream and the one-stream ablations'
-# (lags_v99.py fine_only_encoder).
-fine_stream_layer = dict(
-    type='LaGSFineStreamLayer',
-    num_heads=8,
-    window=1024,
-    ffn_channels=512,
-    sca_cfg=dict(num_heads=8, num_points=8),
 )
 
 # Test-time Gaussian sampling from fixed seeds (VoxelToGaussianSampler.test_seed): the baselines of

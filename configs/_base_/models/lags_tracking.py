@@ -17,14 +17,12 @@ lags_tracker = dict(
     max_reported_boxes=150,
     post_center_range=[-61.2, -61.2, -10.0, 61.2, 61.2, 10.0],
     use_future_motion=True,
-    per_frame=False,  # True: the Per-Frame baseline (fresh ids every frame)
 )
-# grid / embed_dims / num_classes come from the model (LaGS.__init__). The released ST-Refiner
+# grid / embed_dims / num_classes / pc_range (model.box_range) come from the model. The released ST-Refiner
 # (PF-Track's spatio-temporal reasoner: history, spatial and future transformers of 2 layers each,
 # FFN 1024, 2-layer heads; boxes normalised over the released box range).
 lags_refiner = dict(
     type='PFTrackRefiner',
-    variant='released',
     num_heads=8,
     ffn_dims=1024,
     num_history=3,
@@ -48,8 +46,9 @@ lags_released_refiner_loss = dict(lags_refiner_loss, traj_normalizer='all_values
 # The stage-2 model delta shared by every stage-2 paper config: clips, tracker, refiner and its losses,
 # and the learned instance query features of the released stage 2 (query_feat_embedding).
 lags_stage2_model = dict(
+    type='LaGSTracking',
     data_preprocessor=dict(type='LaGSClipDataPreprocessor'),
-    decoder=dict(released_head=dict(learned_query_feats=True)),
+    decoder=dict(learned_query_feats=True),
     tracker=lags_tracker,
     refiner=lags_refiner,
     refiner_loss=lags_released_refiner_loss,

@@ -3,7 +3,7 @@
 # (docs/parity.md: every block, its official key prefix and the released-vs-paper-text options).
 # Every stage is a registered module; swap one by editing its dict (e.g. `encoder` -> COTREncoder).
 # The delta of ./lags_common.py (grid, classes, preprocessor, stage sizes, losses, merge) that makes
-# its blocks the released ones; ./lags_compact.py is the other delta (the CPU smoke model's base).
+# its blocks the released ones; the CPU smoke model (configs/lags/lags-smoke_*) is it at small widths.
 _base_ = ['./lags_common.py']
 
 embed_dims = {{_base_.embed_dims}}
@@ -26,7 +26,7 @@ _sem_match_costs = [  # released semantic matcher: focal class 2 + mask BCE 5 + 
     dict(type='mmdet.DiceCost', pred_act=True, eps=_dice_cost_eps, naive_dice=True, weight=5.0),
 ]
 # Released Gaussian heads: 2-hidden-layer MLPs (class with LayerNorm, geometry without, feature with).
-_gaussian_head = dict(decoder='mlp', num_hidden_layers=2)
+_gaussian_head = dict(num_hidden_layers=2)
 # The released stream input: a query projection and the Gaussian heads.
 _released_stream = dict(query_proj=dict(), head=_gaussian_head)
 
@@ -64,7 +64,7 @@ model = dict(
         # Released: the semantic queries classify over every class (things as regions, and free).
         semantic_classes={{_base_.semantic_classes}},
         # stage 1 (f1): instance query features start at zero; stage 2 learns them (lags_tracking.py)
-        released_head=dict(learned_query_feats=False),
+        learned_query_feats=False,
         criterion=dict(
             num_match_points=None,  # released: the matching costs over every visible voxel
             inst_assigner=dict(
@@ -78,27 +78,16 @@ model = dict(
 )
 
 # The one-stream encoder of the ablations (configs/ablations/lags-1s-*): the released hierarchical
-# transformer interleaves two streams, so one fine stream runs this package's fine-stream layer
-# (sliding-window self-attention, deformable image cross-attention, FFN 512) at the released widths;
-# one layer, decoded from its only layer (the deeper ablations set num_layers and decode_layer=-2,
-# the released penultimate-layer decoding, on top).
+# transformer with the coarse stream removed (per layer the fine ops only: sliding-window
+# self-attention, deformable image cross-attention, FFN, post-FFN; no SMSA); one layer, decoded from
+# its only layer (the deeper ablations set num_layers and decode_layer=-2, the released
+# penultimate-layer decoding, on top).
 fine_only_encoder = dict(
     num_layers=1,
     decode_layer=-1,
     streams=dict(
         _delete_=True,
-        fine=dict(
-            level=0,
-            in_channels=32,
-            num_points=8192,
-            scale_range=(0.1, 1.5),
-            query_proj=dict(),
-            head=_gaussian_head,
-            layer={{_base_.fine_stream_layer}},
-        ),
+        fine=dict(level=0, in_channels=32, num_points=8192, scale_range=(0.1, 1.5), **_released_stream),
     ),
-    transformer=None,
     coarse_stream=None,
-    keypoint_feats='query',
-    keypoint_coords='means',
 )

@@ -16,8 +16,10 @@ from lags.structures import GridSpec
 GRID = (8, 8, 4)
 #: The grid of the decoder tests: the paper's range in 8 x 8 x 4 voxels (10 x 10 x 1.6 m).
 TEST_GRID = GridSpec((-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), (10.0, 10.0, 1.6))
+#: The released box code's range (model.box_range in the paper configs).
+BOX_RANGE = (-51.2, -51.2, -1.0, 51.2, 51.2, 5.4)
 REPO_ROOT = osp.dirname(osp.dirname(osp.dirname(osp.dirname(osp.abspath(__file__)))))
-PAPER_MODEL = osp.join(REPO_ROOT, 'configs', '_base_', 'models', 'lags_compact.py')
+PAPER_MODEL = osp.join(REPO_ROOT, 'configs', '_base_', 'models', 'lags_v99.py')
 
 
 def paper_criterion_cfg(**overrides) -> dict:
@@ -72,9 +74,10 @@ def tiny_decoder_cfg(**overrides) -> dict:
         deform_points=2,
         pos_num_feats=16,
         dropout=0.0,
-        position_embedding=dict(depth_num=8),
+        perspective_embedding=dict(depth_num=8),
         criterion=paper_criterion_cfg(num_match_points=64),
         grid=TEST_GRID,
+        box_range=BOX_RANGE,
     )
     cfg.update(overrides)
     return cfg

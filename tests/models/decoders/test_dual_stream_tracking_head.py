@@ -1,12 +1,12 @@
-"""Unit tests of the released tracking head pieces (parity: tests/parity/test_tracking_head.py)."""
+"""Unit tests of the released tracking head and its layer (parity: tests/parity/test_tracking_head.py;
+the decoder interface around it: ./test_track_occ_decoder.py)."""
 
 import pytest
 import torch
 
 from lags.models.decoders import LaGSDeformableAttention3D, LaGSDualStreamTrackingHead, TrackOccDecoderLayer
 
-#: The released box code's range (model.box_range in the paper configs).
-BOX_RANGE = (-51.2, -51.2, -1.0, 51.2, 51.2, 5.4)
+from .conftest import BOX_RANGE
 
 
 def test_head_rejects_bad_volume():
@@ -31,9 +31,76 @@ def test_f1_has_zero_instance_features():
     assert pos.shape == (3, 256) and ref.shape == (3, 3)
 
 
-def test_layer_rejects_unknown_order():
-    with pytest.raises(ValueError, match='op_order'):
-        TrackOccDecoderLayer(op_order='nope')
+def _layer_args(chans: int = 16) -> dict:
+    torch.manual_seed(0)
+    return dict(
+        query=torch.randn(1, 3, chans),
+        query_pos=torch.randn(1, 3, chans),
+        reference_points=torch.rand(1, 3, 3),
+        other=torch.randn(1, 2, chans),
+        other_pos=torch.randn(1, 2, chans),
+        img_tokens=torch.randn(1, 7, chans),
+        img_pos=torch.randn(1, 7, chans),
+        volume=torch.randn(1, chans, 4, 4, 2),
+        gauss_feats=torch.randn(1, 5, chans),
+        gauss_pos=torch.randn(1, 5, chans),
+    )
+
+
+def _layer(**kw) -> TrackOccDecoderLayer:
+    torch.manual_seed(0)
+    cfg = dict(embed_dims=16, num_heads=2, ffn_dims=32, deform_heads=2, deform_points=2, dropout=0.0)
+    return TrackOccDecoderLayer(**{**cfg, **kw}).eval()
+
+
+def test_decoder_layer_reads_every_source_in_the_released_order():
+    layer, args = _layer(), _layer_args()
+    trace: dict = {}
+    out = layer(**args, trace=trace)
+    assert out.shape == (1, 3, 16)
+    assert tuple(trace) == TrackOccDecoderLayer.ORDER
+    assert TrackOccDecoderLayer.ORDER == (
+        'self_attn',
+        'img_attn',
+        'voxel_attn',
+        'gauss_attn',
+        'stream_attn',
+        'ffn',
+    )
+    torch.testing.assert_close(trace['ffn'], out)
+    for name in ('other', 'img_tokens', 'volume', 'gauss_feats', 'img_pos', 'gauss_pos', 'query_pos'):
+        # a random change (adding the same vector to every key would leave the softmax unchanged)
+        changed = layer(**{**args, name: args[name] + torch.randn_like(args[name])})
+        assert (changed - out).abs().max() > 1e-4, name
+    with pytest.raises(ValueError, match='with_gaussian_attn'):
+        layer(**{**args, 'gauss_feats': None})
+
+
+def test_decoder_layer_block_switches():
+    """Without Gaussian attention (COTR) that block is absent and passes through; an empty other
+    stream (no instance queries) skips the stream attention."""
+    args = _layer_args()
+    plain = _layer(with_gaussian_attn=False)
+    assert plain.gauss_attn is None
+    trace: dict = {}
+    plain(**{**args, 'gauss_feats': None, 'gauss_pos': None}, trace=trace)
+    assert torch.equal(trace['gauss_attn'], trace['voxel_attn'])
+    trace = {}
+    _layer()(**{**args, 'other': args['other'][:, :0], 'other_pos': args['other_pos'][:, :0]}, trace=trace)
+    assert torch.equal(trace['stream_attn'], trace['gauss_attn'])
+
+
+def test_decoder_layer_uses_the_released_voxel_attention():
+    attn = _layer().voxel_attn
+    assert attn.offset_unit == 0.5 and attn.value_proj.bias is not None
+    assert _layer(voxel_offset_unit=1.0).voxel_attn.offset_unit == 1.0
+
+
+def test_mask_logits_is_the_per_voxel_dot_product():
+    embed, volume = torch.randn(2, 2, 3, 5), torch.randn(2, 5, 4, 3, 2)
+    logits = LaGSDualStreamTrackingHead.mask_logits(embed, volume)
+    assert logits.shape == (2, 2, 3, 4, 3, 2)
+    torch.testing.assert_close(logits[1, 0, 2, 3, 0, 1], embed[1, 0, 2] @ volume[1, :, 3, 0, 1])
 
 
 def test_project_before_sampling_matches_after_without_bias():
@@ -47,58 +114,6 @@ def test_project_before_sampling_matches_after_without_bias():
         torch.randn(1, 16, 3, 4, 5).double(),
     )
     torch.testing.assert_close(a(q, ref, vol), b(q, ref, vol))
-
-
-def _released_decoder(**kw):
-    from mmdet3d.registry import MODELS
-
-    from .conftest import tiny_decoder_cfg
-
-    cfg = tiny_decoder_cfg(semantic_classes=tuple(range(18)), released_head=dict(**kw), box_range=BOX_RANGE)
-    dec = MODELS.build(cfg)
-    dec.init_weights()
-    return dec.eval()
-
-
-def _decoder_inputs(bsz=1, ncam=2, chans=32):
-    from .conftest import GRID, make_lidar2img
-
-    torch.manual_seed(0)
-    means = torch.rand(bsz, 5, 3) * torch.tensor([80.0, 80.0, 6.4]) + torch.tensor([-40.0, -40.0, -1.0])
-    return dict(
-        volume=torch.randn(bsz, chans, *GRID),
-        img_feats=[torch.randn(bsz, ncam, chans, 4, 6)],
-        lidar2img=make_lidar2img(bsz, ncam),
-        img_shape=(32, 48),
-        gauss_feats=torch.randn(bsz, 5, chans),
-        gauss_means=means,
-    )
-
-
-def test_track_occ_decoder_released_interface():
-    dec = _released_decoder(learned_query_feats=False)
-    assert dec.semantic_classes == tuple(range(18))
-    assert sum(p.numel() for p in dec.parameters()) == sum(p.numel() for p in dec.head.parameters())
-    inp = _decoder_inputs()
-    out = dec(**inp)
-    assert len(out['layers']) == 2 and out['num_track_queries'] == 0
-    last = out['layers'][-1]
-    assert last['inst_cls_logits'].shape == (1, 6, 10) and last['sem_cls_logits'].shape == (1, 4, 18)
-    assert last['inst_boxes'].shape == (1, 6, 10) and last['sem_mask_embed'].shape == (1, 4, 32)
-    # The centre of the box code is the refined reference point (over the grid, as the tracks keep it).
-    torch.testing.assert_close(dec.grid.normalise(last['inst_boxes'][..., :3]), out['inst_ref_points'])
-    tracked = dec(
-        **inp, track_queries=out['inst_queries'][:, :2], track_ref_points=out['inst_ref_points'][:, :2]
-    )
-    assert tracked['num_track_queries'] == 2 and tracked['layers'][-1]['inst_boxes'].shape == (1, 8, 10)
-
-
-def test_track_occ_decoder_released_rejects_missing_gaussians():
-    dec = _released_decoder()
-    inp = _decoder_inputs()
-    inp.pop('gauss_feats')
-    with pytest.raises(ValueError, match='coarse Gaussians'):
-        dec(**inp)
 
 
 def test_released_init_weights():

@@ -232,11 +232,9 @@ def test_decoder_loss_checks_track_gt_ids(decoder_cfg):
         )
     )
     layer, volume = _perfect(scene_gt(), q_inst=4, q_sem=2, inst_slots=(3, 0, 2), sem_slots=(1, 0))
-    out = dict(layers=[layer], num_track_queries=2)
+    out = dict(layers=[layer], volume=volume, num_track_queries=2)
     assert torch.isfinite(
-        dec.loss(out, volume, [as_sample(scene_gt())], track_gt_ids=[torch.tensor([3, 0])]).losses[
-            'loss_inst_cls'
-        ]
+        dec.loss(out, [as_sample(scene_gt())], track_gt_ids=[torch.tensor([3, 0])]).losses['loss_inst_cls']
     )
     with pytest.raises(ValueError, match='track_gt_ids'):
-        dec.loss(out, volume, [as_sample(scene_gt())], track_gt_ids=[torch.tensor([3])])
+        dec.loss(out, [as_sample(scene_gt())], track_gt_ids=[torch.tensor([3])])

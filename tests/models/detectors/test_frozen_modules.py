@@ -1,6 +1,6 @@
-"""``LaGS(frozen=...)``: frozen modules get no gradient and stay in eval mode; with the whole
-single-frame model frozen, CTVIS clip training trains only the association head (the Table-I
-setting: one shared single-frame model)."""
+"""``frozen=...`` of the LaGS detectors: frozen modules get no gradient and stay in eval mode; with
+the whole single-frame model frozen, CTVIS clip training (``LaGSAssociationTracker``) trains only the
+association head (the Table-I setting: one shared single-frame model)."""
 
 from __future__ import annotations
 
@@ -8,11 +8,13 @@ import pytest
 import torch
 from mmengine.dataset import pseudo_collate
 
-from lags.models.detectors.lags import SINGLE_FRAME_MODULES
+from lags.models.detectors import SINGLE_FRAME_MODULES
 
 from ._smoke import build_smoke_model, frame_results, pack
 
 CTVIS = dict(
+    type='LaGSAssociationTracker',
+    tracker=dict(type='LaGSCTVISAssociator'),
     data_preprocessor=dict(type='LaGSClipDataPreprocessor'),
     assoc_head=dict(type='CTVISEmbedHead', hidden_dims=16, out_dims=16),
     assoc_loss=dict(type='CTVISContrastiveLoss'),

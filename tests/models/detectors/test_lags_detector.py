@@ -55,11 +55,21 @@ def test_losses_finite_and_gradients_reach_every_stage(model, with_object):
         assert grads and any(g.abs().sum() > 0 for g in grads), f'no gradient reaches {part}'
 
 
+def test_a_clip_is_refused_with_the_model_type_that_takes_it(model):
+    model.train()
+    data = batch(model, seeds=(0,))
+    clip = data['inputs']['imgs'][:, None]  # (B, T=1, N, 3, H, W)
+    with pytest.raises(ValueError, match="LaGS takes single frames.*model.type='LaGSTracking'"):
+        model(dict(imgs=clip), [data['data_samples']], mode='loss')
+    with pytest.raises(ValueError, match='LaGS takes single frames'):
+        model(dict(imgs=clip), data['data_samples'], mode='predict')
+
+
 def test_the_criterion_assigns_the_car_and_nothing_else(model):
     model.train()
     data = batch(model, seeds=(0,))
-    out = model._forward_frame(data['inputs']['imgs'], data['data_samples'])
-    _, assigned = model._frame_losses(out, data['inputs']['imgs'], data['data_samples'])
+    out = model.forward_frame(data['inputs']['imgs'], data['data_samples'])
+    _, assigned = model.frame_losses(out, data['data_samples'])
     assert isinstance(out.encoder, EncoderOutput)
     assert assigned[0].shape == (60,) and sorted(assigned[0].unique().tolist()) == [0, CAR_ID]
     assert int((assigned[0] == CAR_ID).sum()) == 1
@@ -89,7 +99,7 @@ def test_predict_equals_the_fusion_head_on_the_decoder_outputs(model):
     data = batch(model, seeds=(3,), training=False)
     with torch.no_grad():
         torch.manual_seed(1)
-        out = model._forward_frame(data['inputs']['imgs'], data['data_samples'])
+        out = model.forward_frame(data['inputs']['imgs'], data['data_samples'])
         expected = model.panoptic_fusion_head(out.decoder, out.encoder.voxel_feats)[0]
         torch.manual_seed(1)
         sample = model(data['inputs'], data['data_samples'], mode='predict')[0]
@@ -122,11 +132,12 @@ def test_encoder_decoder_coupling_is_checked_when_the_model_is_built():
     cfg = smoke_model_cfg(stage=1)
     single = copy.deepcopy(cfg)
     single['encoder']['streams'].pop('coarse')
+    single['encoder']['coarse_stream'] = None  # the one-stream encoder (lags_v99.py fine_only_encoder)
     with pytest.raises(ValueError, match='with_gaussian_attn=True.*provides no coarse Gaussians'):
         MODELS.build(single)
     single['decoder']['with_gaussian_attn'] = False
     model = MODELS.build(single)
-    assert model.encoder.coarse_stream is None and model.encoder.smsa is None
+    assert model.encoder.coarse_stream is None and model.encoder.transformer.stream_names == ('fine',)
     two = copy.deepcopy(cfg)
     two['decoder']['with_gaussian_attn'] = False
     with pytest.raises(ValueError, match='with_gaussian_attn=False.*provides coarse Gaussians'):
@@ -169,7 +180,7 @@ def test_ego_grid_frame_equals_lidar_frame_of_the_same_geometry(model):
         data = model.data_preprocessor(dict(inputs=dict(img=[img]), data_samples=[sample]), training=False)
         torch.manual_seed(0)
         with torch.no_grad():
-            outs[frame] = (model._forward_frame(data['inputs']['imgs'], data['data_samples']), sample)
+            outs[frame] = (model.forward_frame(data['inputs']['imgs'], data['data_samples']), sample)
     model.grid = dataclasses.replace(model.grid, frame='lidar')
     (a, sample_a), (b, sample_b) = outs['lidar'], outs['ego']
     torch.testing.assert_close(b.encoder.voxel_feats, a.encoder.voxel_feats, atol=1e-4, rtol=1e-4)

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import pytest
 import torch
+from mmdet3d.registry import MODELS
 from mmengine.dataset import pseudo_collate
 
+from lags.models.detectors import LaGS, LaGSTracking
 from lags.structures import NO_GT
 
-from ._smoke import CAR_ID, build_smoke_model, frame_results, pack
+from ._smoke import CAR_ID, build_smoke_model, frame_results, pack, smoke_model_cfg
 
 EGO_SPEED, FRAME_DT = 1.0, 0.5  # m/s along x, seconds between frames
 
@@ -32,7 +34,8 @@ def _clip_batch(model, num_frames=2):
 
 
 def test_tracking_parts_take_the_models_grid_and_the_decoders_sizes(model):
-    assert model.runtime_tracker.grid is model.grid and model.refiner.grid is model.grid
+    assert type(model) is LaGSTracking and isinstance(model, LaGS)
+    assert model.tracker.grid is model.grid and model.refiner.grid is model.grid
     assert model.refiner.embed_dims == model.decoder.embed_dims == 64
     assert model.refiner.num_classes == len(model.decoder.thing_classes)
     assert model.refiner_loss.thing_classes == model.decoder.thing_classes
@@ -55,6 +58,37 @@ def test_clip_losses_include_the_refiner_and_are_finite(model):
     total.backward()
     refiner_grads = [p.grad for p in model.refiner.parameters() if p.grad is not None]
     assert refiner_grads and any(g.abs().sum() > 0 for g in refiner_grads)
+
+
+def test_clip_loss_and_the_single_frame_loss_run_on_the_same_weights(model):
+    """LaGSTracking trains on clips; the single-frame LaGS built from the same config without its
+    tracking parts trains on frames with the same weights; each refuses the other's input."""
+    model.train()
+    clip = _clip_batch(model, 2)
+    frame = model.data_preprocessor(
+        dict(inputs=dict(img=[_frame(model, 0, True)[0]]), data_samples=[_frame(model, 0, True)[1]]),
+        training=True,
+    )
+    with pytest.raises(ValueError, match=r'LaGSTracking takes clips \(B, T, N, 3, H, W\), got single frames'):
+        model(frame['inputs'], frame['data_samples'], mode='loss')
+    cfg = {
+        k: v for k, v in smoke_model_cfg(stage=2).items() if k not in ('tracker', 'refiner', 'refiner_loss')
+    }
+    single = MODELS.build(dict(cfg, type='LaGS'))
+    assert type(single) is LaGS
+    fit = single.load_state_dict(model.state_dict(), strict=False)
+    assert (
+        not fit.missing_keys
+        and fit.unexpected_keys
+        and all(k.startswith('refiner.') for k in fit.unexpected_keys)
+    )
+    single.train()
+    losses = single(frame['inputs'], frame['data_samples'], mode='loss')
+    assert torch.isfinite(losses['loss_inst_mask']) and 'loss_refine_cls' not in losses
+    with pytest.raises(ValueError, match='LaGS takes single frames'):
+        single(clip['inputs'], clip['data_samples'], mode='loss')
+    clip_losses = model(clip['inputs'], clip['data_samples'], mode='loss')
+    assert torch.isfinite(clip_losses['loss_inst_mask']) and torch.isfinite(clip_losses['loss_refine_cls'])
 
 
 def test_second_frame_loss_reaches_the_refiner_but_not_the_first_frames_decoder(model):
@@ -115,7 +149,7 @@ def _predict_sequence(model, starts):
 
 def test_sequential_inference_resets_at_sequence_start_and_ids_come_from_the_tracker(model):
     # Force every query to be born so that ids exist without training: lower the thresholds.
-    tracker, fusion = model.runtime_tracker, model.panoptic_fusion_head
+    tracker, fusion = model.tracker, model.panoptic_fusion_head
     saved = tracker.birth_score_thr, tracker.output_score_thr, tracker.track_score_thr
     tracker.birth_score_thr = tracker.output_score_thr = tracker.track_score_thr = -1.0
     saved_thr = fusion.score_thr
@@ -146,7 +180,7 @@ def test_tracking_inference_rejects_batches(model):
 def test_predict_writes_the_reported_tracks_and_on_request_the_gaussians(model):
     """``pred_track_instances`` are the tracker's reported tracks (every painted id among them, with
     a dataset class, score and box each); ``pred_gaussians`` only when asked for."""
-    tracker, fusion = model.runtime_tracker, model.panoptic_fusion_head
+    tracker, fusion = model.tracker, model.panoptic_fusion_head
     saved = tracker.birth_score_thr, tracker.output_score_thr, tracker.track_score_thr
     tracker.birth_score_thr = tracker.output_score_thr = tracker.track_score_thr = -1.0
     saved_thr = fusion.score_thr

@@ -4,6 +4,7 @@ from mmdet3d.registry import MODELS
 
 from lags.models.encoders import COTREncoder
 from lags.structures import GridSpec
+from tests.models.samples import batch_samples
 
 from ._helpers import IMG_SHAPE, small_scene
 from .test_latent_gaussian_encoder import SMALL, C, small_cfg
@@ -31,7 +32,7 @@ def test_cotr_is_a_drop_in_with_the_same_call_and_output_type():
     assert out.voxel_feats.shape == ref.voxel_feats.shape == (1, C, 16, 16, 4)
     assert out.gaussians is None and out.coarse_feats is None and out.coarse_means is None
     assert not cotr.provides_coarse_gaussians
-    assert cotr.loss(out, torch.zeros(1, 16, 16, 4).long(), torch.ones(1, 16, 16, 4).bool()) == {}
+    assert cotr.loss(out, batch_samples(gt_pano_sem=torch.zeros(1, 16, 16, 4).long())) == {}
     out.voxel_feats.square().mean().backward()
     for name, t in [(f'V{i}', v) for i, v in enumerate(pyramid)] + [('img_feats', img_feats[0])]:
         assert t.grad is not None and t.grad.abs().sum() > 0, f'no gradient reaches {name}'

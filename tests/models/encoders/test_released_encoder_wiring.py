@@ -11,6 +11,7 @@ from mmdet3d.registry import MODELS
 from lags.models.layers import LaGSHierarchicalGaussianTransformer
 from lags.ops.serialize import serialize
 from lags.structures import GridSpec
+from tests.models.samples import batch_samples
 
 from ._helpers import IMG_SHAPE, SMALL_RANGE, SMALL_VOXEL, small_scene
 
@@ -67,7 +68,7 @@ def _run(encoder, seed=0):
 def test_released_encoder_forward_loss_backward():
     encoder = MODELS.build(released_cfg())
     assert isinstance(encoder.transformer, LaGSHierarchicalGaussianTransformer)
-    assert not hasattr(encoder, 'layers') and encoder.smsa is None and not hasattr(encoder, 'input_projs')
+    assert not any(hasattr(encoder, gone) for gone in ('layers', 'smsa', 'input_projs', 'pos_embed'))
     out, pyramid = _run(encoder)
     assert out.voxel_feats.shape == (1, C, *SMALL.shape)
     assert out.voxel_logits.shape == (1, NUM_CLASSES, *SMALL.shape)
@@ -79,7 +80,7 @@ def test_released_encoder_forward_loss_backward():
     assert torch.equal(out.coarse_means, out.coords[coarse])
     labels = torch.randint(0, NUM_CLASSES, (1, *SMALL.shape))
     mask = torch.rand(1, *SMALL.shape) > 0.3
-    losses = encoder.loss(out, labels, mask)
+    losses = encoder.loss(out, batch_samples(gt_pano_sem=labels, mask_camera=mask))
     assert set(losses) == {'loss_voxel'}
     losses['loss_voxel'].backward()
     assert pyramid[0].grad is not None
@@ -119,14 +120,15 @@ def test_serialized_sampling_is_sorted_along_the_curve():
 
 
 def test_bad_released_configs_raise():
-    with pytest.raises(ValueError, match='transformer replaces'):
+    with pytest.raises(ValueError, match=r"streams.fine: missing \[\], unknown \['layer'\]"):
         cfg = released_cfg()
-        cfg['streams']['fine']['layer'] = dict(type='LaGSFineStreamLayer')
+        cfg['streams']['fine']['layer'] = dict(type='LaGSHierarchicalGaussianLayer')
         MODELS.build(cfg)
     with pytest.raises(ValueError, match='loss_semantic needs'):
         MODELS.build(released_cfg(loss_semantic=dict(type='GaussianSemanticLoss')))
     with pytest.raises(ValueError, match='predict_semantics'):
-        MODELS.build(released_cfg(merge=dict(pyramid_channels=(8, 12, 16), decoder_channels=(C, 12, 16))))
+        merge = dict(type='VoxelUNetMerge', pyramid_channels=(8, 12, 16), decoder_channels=(C, 12, 16))
+        MODELS.build(released_cfg(merge=merge))
     with pytest.raises(ValueError, match='decode_layer'):
         MODELS.build(released_cfg(decode_layer=3))
     with pytest.raises(ValueError, match='keypoint_feats'):

@@ -7,6 +7,7 @@ from mmdet3d.registry import MODELS
 from torch import nn
 
 import lags  # noqa: F401  (registration)
+from tests.models.samples import batch_samples
 
 from ._demo import aug_matrix, load_demo, load_images, load_lidar_xyz, sparse_depth
 
@@ -39,10 +40,14 @@ def _real_inputs(demo_dir: str, scale: float, crop_y: int, out_hw: tuple[int, in
     gt_depth = np.stack(
         [sparse_depth(xyz, calib['lidar2cam'][n], calib['cam2img'][n], aug, out_hw) for n in range(6)]
     )
+    # the depth head's camera vector takes the static calibration camera -> LiDAR grid frame, as
+    # LaGSGridFrame writes it (cam2grid)
+    cam2grid = np.linalg.inv(calib['lidar2ego']) @ calib['cam2ego']
     geometry = dict(
         cam2img=torch.from_numpy(calib['cam2img'])[None],
         lidar2cam=torch.from_numpy(calib['lidar2cam'])[None],
         img_aug_matrix=torch.from_numpy(np.broadcast_to(aug, (6, 4, 4)).copy())[None],
+        cam2grid=torch.from_numpy(cam2grid)[None],
     )
     return imgs, geometry, torch.from_numpy(gt_depth)[None]
 
@@ -61,11 +66,18 @@ def test_gradients_reach_backbone_depth_head_and_voxel_backbone(nuscenes_demo_di
             stage_out_channels=(16, 16, 24, 32),
             layers_per_block=2,
         ),
-        neck=dict(type='LaGSCPFPN', in_channels=[24, 32], out_channels=16, num_outs=1),
+        neck=dict(type='LaGSFPN', in_channels=[24, 32], out_channels=16, num_outs=1),
         view_transformer=dict(
             type='LSSViewTransformer',
             in_channels=16,
-            depth_head=dict(type='LaGSDepthHead', mid_channels=16, context_channels=8, num_blocks=1),
+            depth_head=dict(
+                type='CameraAwareDepthNet',
+                mid_channels=16,
+                context_channels=8,
+                num_blocks=1,
+                aspp_kernel_sizes=(1, 3),
+                aspp_dilations=(1, 2),
+            ),
             grid=dict(range=PAPER_RANGE, voxel_size=(0.8, 0.8, 0.8)),
         ),
         voxel_backbone=dict(type='VoxelFPN', in_channels=8, channels=(4, 8, 8)),
@@ -90,7 +102,7 @@ def test_gradients_reach_backbone_depth_head_and_voxel_backbone(nuscenes_demo_di
     model.zero_grad(set_to_none=True)
 
     # 2) The LiDAR depth loss reaches D and the image backbone, not F or the voxel backbone.
-    loss = model.view_transformer.loss(depth, gt_depth)['loss_depth']
+    loss = model.view_transformer.loss(depth, batch_samples(gt_depth=gt_depth))['loss_depth']
     assert torch.isfinite(loss) and float(loss.detach()) > 0
     loss.backward()
     assert float(head.depth_conv.weight.grad.abs().sum()) > 0 and float(stem.grad.abs().sum()) > 0
@@ -99,18 +111,19 @@ def test_gradients_reach_backbone_depth_head_and_voxel_backbone(nuscenes_demo_di
 
 @pytest.mark.full_size
 def test_paper_config_on_six_real_images_320x800(nuscenes_demo_dir):
-    """VoVNetV2-99 + CPFPN + LSS (92 bins, 256 ch, 200x200x16) + VoxelFPN on the real 320x800 views."""
+    """VoVNetV2-99 + LaGSFPN + camera-aware depth net + LSS (92 bins, 256 ch, 200x200x16) + VoxelFPN
+    on the real 320x800 views."""
     torch.manual_seed(0)
     imgs, geometry, gt_depth = _real_inputs(nuscenes_demo_dir, 0.5, 130, (320, 800))
     model = FrontEnd(
         backbone=dict(type='VoVNetV2', depth=99, out_indices=(2, 3)),
-        neck=dict(type='LaGSCPFPN', in_channels=[768, 1024], out_channels=256, num_outs=1),
+        neck=dict(type='LaGSFPN', in_channels=[768, 1024], out_channels=256, num_outs=1),
         view_transformer=dict(type='LSSViewTransformer', grid=dict(range=PAPER_RANGE, voxel_size=(0.4,) * 3)),
         voxel_backbone=dict(type='VoxelFPN'),
     ).eval()
     with torch.no_grad():
         pyramid, volume, depth = model(imgs, **geometry)
-        loss = model.view_transformer.loss(depth, gt_depth)['loss_depth']
+        loss = model.view_transformer.loss(depth, batch_samples(gt_depth=gt_depth))['loss_depth']
     assert depth.shape == (1, 6, 92, 20, 50)
     assert volume.shape == (1, 256, 200, 200, 16)
     assert [tuple(v.shape) for v in pyramid] == [

@@ -20,6 +20,19 @@ def test_released_sizes_and_shapes():
     assert isinstance(out, tuple) and [o.shape for o in out] == [(1, 256, 5, 7)]
 
 
+def test_one_level_is_a_lateral_and_an_output_conv_without_dead_parameters():
+    """The smoke model's neck (one backbone level in, one out): output_conv(lateral_conv(x)), and every
+    parameter gets a gradient from the single output."""
+    torch.manual_seed(0)
+    neck = MODELS.build(dict(type='LaGSFPN', in_channels=[6], out_channels=4, num_outs=1))
+    x = torch.randn(2, 6, 5, 7)
+    (out,) = neck([x])
+    torch.testing.assert_close(out, neck.output_convs[0](neck.lateral_convs[0](x)))
+    out.sum().backward()
+    assert all(p.grad is not None for p in neck.parameters())
+    assert _count(neck) == (6 * 4 + 4) + (4 * 4 * 9 + 4)
+
+
 def test_out_levels_drop_finer_inputs_and_follow_the_top_down_sum():
     torch.manual_seed(0)
     neck = MODELS.build(

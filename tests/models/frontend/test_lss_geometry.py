@@ -24,12 +24,13 @@ BIN_STARTS = 1.0 + np.arange(92) * 44.0 / 92  # uniform 92 bins over [1, 45] m: 
 #: float32 frustum (the release's): metres of error allowed against the float64 hand points (<= 61 m).
 ATOL_F32 = 3e-5
 PAPER_GRID = GridSpec((-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), (VOXEL,) * 3)
+#: A tiny released depth head: only the geometry is tested here.
+HEAD = dict(type='CameraAwareDepthNet', mid_channels=4, context_channels=4, num_blocks=0, with_aspp=False)
 
 
 @pytest.fixture(scope='module')
 def vt() -> LSSViewTransformer:
-    head = dict(type='LaGSDepthHead', mid_channels=4, context_channels=4, num_blocks=0)
-    return LSSViewTransformer(grid=PAPER_GRID, in_channels=4, depth_head=head, with_loss=False)
+    return LSSViewTransformer(grid=PAPER_GRID, in_channels=4, depth_head=HEAD, with_loss=False)
 
 
 @pytest.fixture(scope='module')
@@ -202,9 +203,8 @@ def test_points_outside_grid_are_dropped_not_clamped(vt, demo, plain):
 
 
 def test_ego_frame_and_frame_augmentation(demo):
-    head = dict(type='LaGSDepthHead', mid_channels=4, context_channels=4, num_blocks=0)
-    vt_ego = LSSViewTransformer(grid=PAPER_GRID, in_channels=4, depth_head=head, with_loss=False, frame='ego')
-    vt_lidar = LSSViewTransformer(grid=PAPER_GRID, in_channels=4, depth_head=head, with_loss=False)
+    vt_ego = LSSViewTransformer(grid=PAPER_GRID, in_channels=4, depth_head=HEAD, with_loss=False, frame='ego')
+    vt_lidar = LSSViewTransformer(grid=PAPER_GRID, in_channels=4, depth_head=HEAD, with_loss=False)
     feat_hw = (4, 6)
     cam2img = torch.from_numpy(demo['cam2img'])[None]
     pts_ego = vt_ego.get_geometry(feat_hw, cam2img=cam2img, cam2ego=torch.from_numpy(demo['cam2ego'])[None])
@@ -273,7 +273,7 @@ def test_grid_frame_writes_the_lifting_and_camera_vector_matrices(demo, frame):
     vt = LSSViewTransformer(
         grid=PAPER_GRID,
         in_channels=4,
-        depth_head=dict(type='LaGSDepthHead', mid_channels=4, context_channels=4, num_blocks=0),
+        depth_head=HEAD,
         with_loss=False,
     )
     ours = vt.get_geometry(feat_hw, img2grid=torch.from_numpy(out['img2grid'])[None])

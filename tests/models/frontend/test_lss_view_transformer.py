@@ -10,10 +10,19 @@ from mmdet3d.registry import MODELS
 import lags  # noqa: F401  (registration)
 from lags.models.view_transformers import float32_grid_shape, image_to_frame
 from lags.structures import GridSpec
+from tests.models.samples import batch_samples
 
 SMALL_GRID = GridSpec((-8.0, -8.0, -2.0, 8.0, 8.0, 2.0), (1.0, 1.0, 1.0))
 PAPER_GRID = GridSpec((-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), (0.4, 0.4, 0.4))
-SMALL_HEAD = dict(type='LaGSDepthHead', mid_channels=8, context_channels=3, num_blocks=1)
+#: The released depth head at tiny widths (ASPP of two branches).
+SMALL_HEAD = dict(
+    type='CameraAwareDepthNet',
+    mid_channels=8,
+    context_channels=3,
+    num_blocks=1,
+    aspp_kernel_sizes=(1, 3),
+    aspp_dilations=(1, 2),
+)
 
 
 def _pinhole_rig(bsz=1, ncam=2):
@@ -34,6 +43,13 @@ def _pinhole_rig(bsz=1, ncam=2):
     return cam2img, lidar2cam
 
 
+def _cameras(bsz=1, ncam=2):
+    """The rig's forward inputs: cam2img, lidar2cam and the depth head's static calibration
+    cam2grid (here the lifting's camera pose: a LiDAR grid frame without ego motion)."""
+    cam2img, lidar2cam = _pinhole_rig(bsz, ncam)
+    return dict(cam2img=cam2img, lidar2cam=lidar2cam, cam2grid=torch.linalg.inv(lidar2cam))
+
+
 def _vt(**kwargs):
     cfg = dict(
         type='LSSViewTransformer',
@@ -52,15 +68,16 @@ def _vt(**kwargs):
 def test_forward_shapes_and_mass_conservation():
     torch.manual_seed(0)
     vt = _vt()
-    cam2img, lidar2cam = _pinhole_rig(bsz=2)
+    cams = _cameras(bsz=2)
+    cam2img, lidar2cam = cams['cam2img'], cams['lidar2cam']
     feats = torch.randn(2, 2, 6, 4, 8)  # a 16x32 image at stride 4
-    volume, depth = vt(feats, cam2img=cam2img, lidar2cam=lidar2cam)
+    volume, depth = vt(feats, **cams)
     assert volume.shape == (2, 3, 16, 16, 4) and depth.shape == (2, 2, 6, 4, 8)
     assert volume.dtype == torch.float32
     # Every pseudo point of this rig lies inside the 16x16x4 m grid: nothing is lost.
     plan = vt.build_plan((4, 8), cam2img=cam2img, lidar2cam=lidar2cam)
     assert plan.num_points == 2 * 2 * 6 * 4 * 8
-    _, context = vt.depth_head(feats)
+    _, context = vt.depth_head(feats, vt.camera_params(cam2img, cam2grid=cams['cam2grid']).float())
     expected = torch.einsum('bndhw,bnchw->bc', depth, context)
     torch.testing.assert_close(volume.sum(dim=(2, 3, 4)), expected, atol=1e-4, rtol=1e-5)
     # Camera 0 looks along +x: all its mass is in x > 0; camera 1 along +y.
@@ -71,22 +88,21 @@ def test_forward_shapes_and_mass_conservation():
 def test_plan_reuse_and_grid_dropping():
     torch.manual_seed(1)
     vt = _vt(depth_max=13.0, num_bins=12)  # far bins leave the 16 x 16 x 4 m grid
-    cam2img, lidar2cam = _pinhole_rig()
+    cams = _cameras()
     feats = torch.randn(1, 2, 6, 4, 8)
     vt.eval()
-    plan = vt.build_plan((4, 8), cam2img=cam2img, lidar2cam=lidar2cam)
+    plan = vt.build_plan((4, 8), cam2img=cams['cam2img'], lidar2cam=cams['lidar2cam'])
     assert 0 < plan.num_points < 2 * 12 * 4 * 8
-    v1, _ = vt(feats, cam2img=cam2img, lidar2cam=lidar2cam)
-    v2, _ = vt(feats, cam2img=cam2img, lidar2cam=lidar2cam, plan=plan)
+    v1, _ = vt(feats, **cams)
+    v2, _ = vt(feats, **cams, plan=plan)
     torch.testing.assert_close(v1, v2, atol=0, rtol=0)
 
 
 def test_gradients_reach_depth_and_context_through_lifting():
     torch.manual_seed(2)
     vt = _vt()
-    cam2img, lidar2cam = _pinhole_rig()
     feats = torch.randn(1, 2, 6, 4, 8, requires_grad=True)
-    volume, _ = vt(feats, cam2img=cam2img, lidar2cam=lidar2cam)
+    volume, _ = vt(feats, **_cameras())
     (volume * torch.randn_like(volume)).sum().backward()
     assert feats.grad.abs().sum() > 0
     assert vt.depth_head.depth_conv.weight.grad.abs().sum() > 0
@@ -96,12 +112,13 @@ def test_gradients_reach_depth_and_context_through_lifting():
 def test_bf16_autocast_keeps_geometry_and_float32_pooling():
     torch.manual_seed(3)
     vt = _vt().eval()
-    cam2img, lidar2cam = _pinhole_rig()
+    cams = _cameras()
+    cam2img, lidar2cam = cams['cam2img'], cams['lidar2cam']
     feats = torch.randn(1, 2, 6, 4, 8)
     ref_plan = vt.build_plan((4, 8), cam2img=cam2img, lidar2cam=lidar2cam)
     with torch.autocast('cpu', dtype=torch.bfloat16):
         plan = vt.build_plan((4, 8), cam2img=cam2img, lidar2cam=lidar2cam)
-        volume, depth = vt(feats, cam2img=cam2img, lidar2cam=lidar2cam)
+        volume, depth = vt(feats, **cams)
     assert torch.equal(plan.voxel_index, ref_plan.voxel_index)
     assert volume.dtype == torch.float32 and depth.dtype == torch.float32
 
@@ -114,16 +131,16 @@ def test_loss_wiring_uses_the_transformer_bins():
     depth = torch.full((1, 2, 6, 4, 8), 1 / 6)
     gt = torch.zeros(1, 2, 16, 32)
     gt[0, 0, 0, 0] = 2.5
-    out = vt.loss(depth, gt)
+    out = vt.loss(depth, batch_samples(gt_depth=gt))
     assert set(out) == {'loss_depth'} and float(out['loss_depth']) > 0
     with pytest.raises(RuntimeError, match='with_loss=False'):
-        _vt(with_loss=False).loss(depth, gt)
+        _vt(with_loss=False).loss(depth, batch_samples(gt_depth=gt))
 
 
 @pytest.mark.parametrize(
     'kwargs, match',
     [
-        (dict(depth_head=dict(SMALL_HEAD, num_bins=5)), 'LaGSDepthHead: num_bins=5 .* conflicts'),
+        (dict(depth_head=dict(SMALL_HEAD, num_bins=5)), 'CameraAwareDepthNet: num_bins=5 .* conflicts'),
         (dict(loss_depth=dict(type='LaGSDepthLoss', depth_max=40.0)), 'LaGSDepthLoss: depth_max=40.0 .*'),
         (dict(grid=dict(range=SMALL_GRID.range, voxel_size=(0.3, 1.0, 1.0))), 'not a whole, positive number'),
         (dict(depth_min=0.0), 'depth_min'),
@@ -142,6 +159,9 @@ def test_paper_defaults():
     assert vt.grid == PAPER_GRID and vt.grid.shape == (200, 200, 16) == float32_grid_shape(vt.grid)
     assert vt.num_bins == 92 and vt.downsample == 16
     assert vt.out_channels == 256 and vt.frame == 'lidar'
+    # the released depth head is the default
+    assert type(vt.depth_head).__name__ == 'CameraAwareDepthNet' and vt.needs_camera_params
+    assert vt.depth_head.num_bins == 92 and vt.depth_head.stem.conv.in_channels == 256
     assert vt.loss_depth.loss_weight == 1.0
     # The release's conventions: bin starts, corner rays, truncation.
     assert (vt.bin_anchor, vt.cell_anchor, vt.voxel_rounding) == ('start', 'corner', 'trunc')
@@ -223,8 +243,9 @@ def test_the_grid_defines_the_volume_and_is_required():
     half = GridSpec((0.0, -8.0, -2.0, 8.0, 8.0, 2.0), (1.0, 1.0, 1.0))  # only x >= 0
     vt = _vt(grid=half.to_dict())
     assert vt.grid == half
-    cam2img, lidar2cam = _pinhole_rig()
-    volume, _ = vt(torch.randn(1, 2, 6, 4, 8), cam2img=cam2img, lidar2cam=lidar2cam)
+    cams = _cameras()
+    cam2img, lidar2cam = cams['cam2img'], cams['lidar2cam']
+    volume, _ = vt(torch.randn(1, 2, 6, 4, 8), **cams)
     assert volume.shape == (1, 3, 8, 16, 4)
     plan = vt.build_plan((4, 8), cam2img=cam2img, lidar2cam=lidar2cam)
     # Camera 0 looks along +x: all its 6 * 4 * 8 points are inside; camera 1 (+y) loses x < 0.
@@ -236,20 +257,24 @@ def test_the_grid_defines_the_volume_and_is_required():
 
 def test_missing_or_bad_camera_inputs_raise():
     vt = _vt()
-    cam2img, lidar2cam = _pinhole_rig()
+    cams = _cameras()
+    cam2img, lidar2cam, cam2grid = cams['cam2img'], cams['lidar2cam'], cams['cam2grid']
     feats = torch.randn(1, 2, 6, 4, 8)
-    with pytest.raises(ValueError, match='needs img2grid or lidar2cam'):
-        vt(feats, cam2img=cam2img)
-    with pytest.raises(ValueError, match='needs img2grid'):
+    # the depth head's camera vector first, then the lifting's geometry
+    with pytest.raises(ValueError, match='needs the camera vector: pass cam2img .* and cam2grid'):
+        vt(feats, cam2img=cam2img, lidar2cam=lidar2cam)
+    with pytest.raises(ValueError, match='needs the camera vector'):
         vt(feats)
+    with pytest.raises(ValueError, match='needs img2grid or lidar2cam'):
+        vt(feats, cam2img=cam2img, cam2grid=cam2grid)
     with pytest.raises(ValueError, match='needs img2grid or cam2ego'):
-        _vt(frame='ego')(feats, cam2img=cam2img, lidar2cam=lidar2cam)
+        _vt(frame='ego')(feats, **cams)
     with pytest.raises(ValueError, match='img_feats'):
-        vt(feats[0], cam2img=cam2img, lidar2cam=lidar2cam)
+        vt(feats[0], **cams)
     bad_aug = torch.eye(4).expand(1, 2, 4, 4).clone()
     bad_aug[..., 2, 2] = 2.0
     with pytest.raises(ValueError, match='keeps depth'):
-        vt(feats, cam2img=cam2img, lidar2cam=lidar2cam, img_aug_matrix=bad_aug)
+        vt(feats, **cams, img_aug_matrix=bad_aug)
 
 
 def test_3x3_and_4x4_augmentation_forms_agree():

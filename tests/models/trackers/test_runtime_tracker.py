@@ -231,15 +231,10 @@ def test_box_output_ranks_reported_slots_by_score_within_the_range():
     assert out.frame_index.tolist() == [0, 1, 2, 4, 5]  # the merge paints every reported slot
 
 
-def test_per_frame_baseline_gives_fresh_ids_every_frame():
-    tr = _tracker(per_frame=True)
-    assert tr.propagate(EYE, 0.0, sequence_start=True) is None
-    out = _update(tr, None, detections([[0.0, 0, 0], [5.0, 0, 0]], [0.9, 0.1]))
-    assert out.instances.ids.tolist() == [0]
-    assert tr.propagate(EYE, 0.5) is None  # nothing is propagated
-    assert _update(tr, None, detections([[0.1, 0, 0]], [0.9])).instances.ids.tolist() == [2]
-    assert tr.propagate(EYE, 0.0, sequence_start=True) is None
-    assert _update(tr, None, detections([[0.1, 0, 0]], [0.9])).instances.ids.tolist() == [0]
+def test_the_per_frame_baseline_is_not_a_mode_of_the_runtime_tracker():
+    """One Per-Frame: LaGSAssociationTracker + LaGSPerFrameAssociator (tests/models/detectors)."""
+    with pytest.raises(TypeError, match='per_frame'):
+        _tracker(per_frame=True)
 
 
 def test_protocol_errors_are_explained():

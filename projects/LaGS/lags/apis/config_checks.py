@@ -66,10 +66,13 @@ def _leaf_paths(node: Any, prefix: str = '') -> Iterable[tuple[str, Any]]:
             yield from _leaf_paths(value, path + '.')
 
 
-def _nearest(word: str, candidates: Iterable[str]) -> list[str]:
+def _did_you_mean(word: str, candidates: Iterable[str], prefix: str = '') -> str:
+    """``'; did you mean a / b?'`` naming the candidates nearest to ``word`` (each after ``prefix``),
+    or ``''`` when none is near: the tail of every "no such key / argument" message."""
     pool = sorted(set(candidates))
-    close = difflib.get_close_matches(word, pool, n=MAX_SUGGESTIONS, cutoff=0.6)
-    return close or difflib.get_close_matches(word, pool, n=MAX_SUGGESTIONS, cutoff=0.3)
+    near = difflib.get_close_matches(word, pool, n=MAX_SUGGESTIONS, cutoff=0.6)
+    near = near or difflib.get_close_matches(word, pool, n=MAX_SUGGESTIONS, cutoff=0.3)
+    return f'; did you mean {" / ".join(prefix + n for n in near)}?' if near else ''
 
 
 def _registries() -> list:
@@ -212,10 +215,9 @@ def check_cfg_options(cfg: Any, options: Mapping[str, Any], source: str = 'the c
         if top not in root:
             if top in runner_keys:
                 continue  # a runner argument the config leaves at its default
-            near = _nearest(top, list(root) + sorted(runner_keys))
             raise ConfigOverrideError(
                 f'--cfg-options {key}: {source} has no key {top!r}, and the runner reads no such key, '
-                f'so the override would be ignored' + (f'; did you mean {" / ".join(near)}?' if near else '')
+                'so the override would be ignored' + _did_you_mean(top, list(root) + sorted(runner_keys))
             )
         if top not in runner_keys:
             uses = [p for p, _ in _leaf_paths(root) if p.split('.')[-1] == top and '.' in p]
@@ -281,15 +283,13 @@ def _check_path(root: Mapping, parts: Sequence[str], key: str, source: str) -> N
             names, builder = accepts
             if names is None or part in names:
                 return  # a new argument its constructor takes
-            near = _nearest(part, set(names) | set(node))
             raise ConfigOverrideError(
                 f'--cfg-options {key}: {here} ({builder}) takes no argument {part!r}'
-                + (f'; did you mean {" / ".join(near)}?' if near else '')
+                + _did_you_mean(part, set(names) | set(node))
             )
-        near = _nearest(part, node)
         raise ConfigOverrideError(
             f'--cfg-options {key}: {source} has no key {part!r} under {here}, so the override would be '
-            'ignored' + (f'; did you mean {" / ".join(f"{here}.{n}" for n in near)}?' if near else '')
+            'ignored' + _did_you_mean(part, node, prefix=f'{here}.')
         )
 
 
@@ -331,10 +331,9 @@ def check_component_args(cfg: Any, source: str = 'the config') -> None:
             continue
         bad = [k for k in hook if k not in accepted and k not in BUILD_KEYS]
         if bad:
-            near = _nearest(bad[0], accepted)
             raise ConfigOverrideError(
                 f'{where} in {source}: {cls.__name__} takes no argument(s) {bad}'
-                + (f'; did you mean {" / ".join(near)}?' if near else '')
+                + _did_you_mean(bad[0], accepted)
                 + ' (it would fail only when the hook first runs)'
             )
     for section in ('train_cfg', 'val_cfg', 'test_cfg'):
@@ -347,10 +346,8 @@ def check_component_args(cfg: Any, source: str = 'the config') -> None:
         names, builder = accepts
         bad = [k for k in node if k not in names and k not in BUILD_KEYS]
         if bad:
-            near = _nearest(bad[0], names)
             raise ConfigOverrideError(
-                f'{section} in {source}: {builder} takes no argument(s) {bad}'
-                + (f'; did you mean {" / ".join(near)}?' if near else '')
+                f'{section} in {source}: {builder} takes no argument(s) {bad}' + _did_you_mean(bad[0], names)
             )
 
 

@@ -11,7 +11,7 @@ output is read from the returned data sample: ``pred_pano_sem`` / ``pred_pano_in
 single-frame model alike) and, on request (``predict(return_gaussians=True)``), ``pred_gaussians``
 and ``pred_occupancy``.
 
-State per inferencer: the tracker's state (``model.runtime_tracker.get_state()``) and the torch
+State per inferencer: the tracker's state (``model.tracker.get_state()``) and the torch
 random-number state are saved after every successful step and put back (``set_state``) before the
 next one, so two inferencers never share a sequence, even over one model object; the model's
 tracker is left as it was found. The random state matters: at test time the encoder's
@@ -171,7 +171,7 @@ class LaGSInferencer(BaseInferencer):
         super().__init__(model, weights, device, scope='mmdet3d', show_progress=show_progress)
         self.device = torch.device(device)
         self._image_size = tuple(image_size) if image_size is not None else self._network_size()
-        _check_tracker(self.model.runtime_tracker)
+        _check_tracker(self._tracker)
         #: The tracker state of this inferencer's sequence (``get_state()``; None: no tracker).
         self._state: dict | None = self._fresh_state()
         self._prev_timestamp: float | None = None
@@ -261,9 +261,14 @@ class LaGSInferencer(BaseInferencer):
         return tuple(int(v) for v in size) if size is not None else None
 
     # ------------------------------------------------------------------ state
+    @property
+    def _tracker(self):
+        """The model's stateful tracker (``LaGSTracking`` / ``LaGSAssociationTracker``; None: ``LaGS``)."""
+        return getattr(self.model, 'tracker', None)
+
     def _fresh_state(self) -> dict | None:
         """The state of a reset tracker (a new sequence); the model's tracker is left as it was."""
-        tracker = self.model.runtime_tracker
+        tracker = self._tracker
         if tracker is None:
             return None
         outside = tracker.get_state()
@@ -321,7 +326,7 @@ class LaGSInferencer(BaseInferencer):
             data = self.pipeline(info)
         except OSError as exc:  # an image file the decoder refuses: the loader's message names it
             raise FrameError(str(exc)) from exc
-        tracker = self.model.runtime_tracker
+        tracker = self._tracker
         # set_state copies the saved state in: a frame that fails half-way leaves self._state as it
         # was, and the model's tracker goes back to what it held before.
         outside = None if tracker is None else tracker.get_state()
@@ -411,7 +416,7 @@ def _check_tracker(tracker: Any) -> None:
     missing = [m for m in ('reset', 'get_state', 'set_state') if not callable(getattr(tracker, m, None))]
     if tracker is not None and missing:
         raise TypeError(
-            f'model.runtime_tracker {type(tracker).__name__} lacks {missing}: LaGSInferencer needs '
+            f'model.tracker {type(tracker).__name__} lacks {missing}: LaGSInferencer needs '
             'reset() / get_state() / set_state(state) (lags.structures.tracker_state.TrackerStateMixin)'
         )
 
@@ -421,7 +426,8 @@ def _track_table(sample: Any) -> dict[str, np.ndarray]:
     if 'pred_track_instances' not in sample:
         raise KeyError(
             'the model wrote no pred_track_instances into the data sample; LaGSInferencer serves '
-            'models whose predict() reports its tracks there (lags.models.detectors.LaGS)'
+            'models whose predict() reports its tracks there (lags.models.detectors: LaGS, LaGSTracking, '
+            'LaGSAssociationTracker)'
         )
     tracks = sample.pred_track_instances
     boxes = _tensor_np(tracks.boxes).astype(np.float32)

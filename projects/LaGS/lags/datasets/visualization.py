@@ -161,16 +161,33 @@ def bev_semantics(
     semantics = np.asarray(semantics)
     if semantics.ndim != 3:
         raise ValueError(f'semantics must be (X, Y, Z), got shape {semantics.shape}')
+    colors, _, _ = _semantic_columns(semantics, palette, free_label, mask)
+    return _to_bev_image(colors, scale)
+
+
+def _semantic_columns(
+    semantics: np.ndarray, palette: Sequence[Sequence[int]], free_label: int, mask: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The top-down view of an (X, Y, Z) class grid shared by :func:`bev_semantics` and
+    :func:`bev_panoptic`.
+
+    Returns:
+        (X, Y, 3) uint8 palette colour of each column's top-most voxel that is not ``free_label``
+        (and inside ``mask``), :data:`EMPTY_COLOR` / :data:`UNKNOWN_COLOR` as in
+        :func:`bev_semantics`; (X, Y) bool whether the column has such a voxel; the (X, Y, Z) bool
+        voxels that count.
+    """
     valid = semantics != free_label
     if mask is not None:
+        mask = np.asarray(mask)
         if mask.shape != semantics.shape:
             raise ValueError(f'mask has shape {mask.shape}, semantics {semantics.shape}')
         valid &= mask.astype(bool)
     top, any_valid = _top_down(semantics.astype(np.int64), valid)
     lut = np.array(list(palette) + [UNKNOWN_COLOR], dtype=np.uint8)
     idx = np.where((top >= 0) & (top < len(palette)), top, len(palette))
-    colors = np.where(any_valid[..., None], lut[idx], np.array(EMPTY_COLOR, dtype=np.uint8))
-    return _to_bev_image(colors.astype(np.uint8), scale)
+    colors = np.where(any_valid[..., None], lut[idx], np.array(EMPTY_COLOR, dtype=np.uint8)).astype(np.uint8)
+    return colors, any_valid, valid
 
 
 def bev_instances(instances: np.ndarray, mask: np.ndarray | None = None, scale: int = 1) -> np.ndarray:
@@ -456,14 +473,8 @@ def bev_panoptic(
         raise ValueError(
             f'semantics {semantics.shape} and instances {instances.shape} must be equal (X, Y, Z)'
         )
-    valid = semantics != free_label
-    if mask is not None:
-        valid &= np.asarray(mask).astype(bool)
-    top_sem, any_valid = _top_down(semantics.astype(np.int64), valid)
+    colors, any_valid, valid = _semantic_columns(semantics, palette, free_label, mask)
     top_inst, _ = _top_down(instances.astype(np.int64), valid)
-    lut = np.array(list(palette) + [UNKNOWN_COLOR], dtype=np.uint8)
-    idx = np.where((top_sem >= 0) & (top_sem < len(palette)), top_sem, len(palette))
-    colors = np.where(any_valid[..., None], lut[idx], np.array(EMPTY_COLOR, dtype=np.uint8)).astype(np.uint8)
     things = any_valid & (top_inst > 0)
     ids = np.unique(top_inst[things])
     if len(ids):

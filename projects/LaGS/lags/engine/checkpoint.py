@@ -26,7 +26,7 @@ from mmengine.runner.checkpoint import CheckpointLoader
 from .nonfinite import list_names
 
 #: Keys of a ``load_from_partial`` config dict (see :func:`partial_load_policy`).
-PARTIAL_LOAD_KEYS = ('allow_missing', 'allow_all')
+PARTIAL_LOAD_KEYS = ('allow_missing', 'allow_unexpected', 'allow_all')
 #: Names listed per category in a checkpoint-fit message before "... and N more": the whole
 #: list of a mismatched 500-tensor model would bury the message.
 MAX_LISTED_KEYS = 20
@@ -150,10 +150,13 @@ class PartialLoadPolicy:
 
     Attributes:
         allow_missing: prefixes of model keys that may be absent (they start fresh).
+        allow_unexpected: prefixes of checkpoint keys the model may lack (they are ignored, e.g. the
+            refiner of stage-2 weights a Per-Frame model decodes without).
         allow_all: any missing / unexpected key and any shape mismatch is allowed (and logged).
     """
 
     allow_missing: tuple[str, ...] = ()
+    allow_unexpected: tuple[str, ...] = ()
     allow_all: bool = False
 
 
@@ -175,17 +178,20 @@ def partial_load_policy(cfg_value: Any) -> PartialLoadPolicy:
     unknown = sorted(set(cfg_value) - set(PARTIAL_LOAD_KEYS))
     if unknown:
         raise ValueError(f'load_from_partial has unknown key(s) {unknown}; known: {list(PARTIAL_LOAD_KEYS)}')
-    prefixes = cfg_value.get('allow_missing', ())
-    if isinstance(prefixes, str):
-        prefixes = (prefixes,)
-    if not isinstance(prefixes, Sequence) or not all(isinstance(p, str) and p for p in prefixes):
-        raise ValueError(
-            f'load_from_partial.allow_missing must be non-empty model-key prefixes, got {prefixes!r}'
-        )
+    allowed = {}
+    for key, what in (('allow_missing', 'model'), ('allow_unexpected', 'checkpoint')):
+        prefixes = cfg_value.get(key, ())
+        if isinstance(prefixes, str):
+            prefixes = (prefixes,)
+        if not isinstance(prefixes, Sequence) or not all(isinstance(p, str) and p for p in prefixes):
+            raise ValueError(
+                f'load_from_partial.{key} must be non-empty {what}-key prefixes, got {prefixes!r}'
+            )
+        allowed[key] = tuple(prefixes)
     allow_all = cfg_value.get('allow_all', False)
     if not isinstance(allow_all, bool):
         raise ValueError(f'load_from_partial.allow_all must be True or False, got {allow_all!r}')
-    return PartialLoadPolicy(allow_missing=tuple(prefixes), allow_all=allow_all)
+    return PartialLoadPolicy(**allowed, allow_all=allow_all)
 
 
 def _fresh_modules(keys: Sequence[str], prefixes: Sequence[str]) -> str:
@@ -214,7 +220,11 @@ def enforce_checkpoint_fit(fit: CheckpointFit, policy: PartialLoadPolicy, filena
     fresh = [k for k in fit.missing if k.startswith(policy.allow_missing)] if policy.allow_missing else []
     refused = CheckpointFit(
         missing=[k for k in fit.missing if k not in set(fresh)],
-        unexpected=fit.unexpected,
+        unexpected=[
+            k
+            for k in fit.unexpected
+            if not (policy.allow_unexpected and k.startswith(policy.allow_unexpected))
+        ],
         shape_mismatches=fit.shape_mismatches,
     )
     if not policy.allow_all and not refused.exact:
@@ -229,6 +239,10 @@ def enforce_checkpoint_fit(fit: CheckpointFit, policy: PartialLoadPolicy, filena
     if fit.missing:
         fresh_modules = _fresh_modules(fit.missing, policy.allow_missing)
         lines.append(f'  modules that start fresh (missing from the checkpoint): {fresh_modules}')
+    unused = [k for k in fit.unexpected if k not in set(refused.unexpected)]
+    if unused:
+        ignored = _fresh_modules(unused, policy.allow_unexpected)
+        lines.append(f'  checkpoint modules the model does not use (ignored): {ignored}')
     if not refused.exact:
         lines.append(
             '  allowed by load_from_partial.allow_all / --allow-partial-load (tensors of another shape '

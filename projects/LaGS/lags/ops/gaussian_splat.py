@@ -56,6 +56,7 @@ from torch import Tensor
 from . import triton as triton_engine
 from .cpu_kernels import load_splat_kernel, resolve_backend
 from .serialize import MAX_DEPTH, serialize
+from .splat_io import SplatInputs, voxel_volumes
 
 #: Widening of every footprint box, in voxels, so that floating-point rounding never drops a voxel
 #: centre that lies on the cutoff surface; extra pairs are removed by the exact cutoff test.
@@ -147,31 +148,20 @@ class SplatPlan:
         return self.grid_shape[0] * self.grid_shape[1] * self.grid_shape[2]
 
 
-def build_plan(
-    means: Tensor,
-    lo: Tensor,
-    size: Tensor,
-    grid_min: Tensor,
-    voxel_size: Tensor,
-    grid_shape: tuple[int, int, int],
-    cutoff: float | None,
-    channels: int,
-    box_scan: bool = False,
-    kernel: ModuleType | None = None,
-) -> SplatPlan:
+def build_plan(inputs: SplatInputs, box_scan: bool = False, kernel: ModuleType | None = None) -> SplatPlan:
     """Sorts and chunks the Gaussians of non-empty footprints.
 
     Args:
-        means: (B, G, 3) centres in metres (only used for the spatial sort).
-        lo: (B, G, 3) int64 first voxel index of each footprint box (already clipped to the grid).
-        size: (B, G, 3) int64 voxels per axis of each box (0 where the box misses the grid).
-        grid_min, voxel_size: (3,) metres. grid_shape: (X, Y, Z). cutoff: Mahalanobis radius
-            applied inside the boxes, or None (every box voxel counts).
-        channels: C, sets the chunk size.
+        inputs: the splat's inputs (see :class:`SplatInputs`); the means only set the spatial sort,
+            the channels C the chunk size.
         box_scan: see :func:`splat_with_footprints`.
         kernel: the fused CPU kernel to run the plan with (None: the chunked PyTorch path).
     """
+    means, lo, size = inputs.means, inputs.lo, inputs.size
+    grid_min, voxel_size, grid_shape = inputs.grid_min, inputs.voxel_size, inputs.grid_shape
+    cutoff = None if inputs.cutoff is None else float(inputs.cutoff)
     bsz, num, _ = means.shape
+    channels = inputs.features.shape[-1]
     device = means.device
     shape_t = torch.tensor(grid_shape, device=device)
     counts = size.prod(-1).reshape(-1)
@@ -375,7 +365,6 @@ class _GaussianSplatFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means, precision, weight_scale, features, plan: SplatPlan, weight_eps: float):
-        channels = features.shape[1]
         if plan.kernel is not None:
             log_free, zero_factors, denom, density, numer = plan.kernel.forward(
                 means, precision, weight_scale, features, *_kernel_plan_args(plan)
@@ -386,19 +375,14 @@ class _GaussianSplatFunction(torch.autograd.Function):
             )
         occ = torch.where(zero_factors > 0, torch.ones_like(log_free), -torch.expm1(log_free))
         feat = numer.mul_(gated_ratio(occ, denom, weight_eps).unsqueeze(1))  # occ * numer / denom, in place
-        nx, ny, nz = plan.grid_shape
-        volume = (plan.batch_size, nx, ny, nz)
-        occ = occ.view(volume)
-        # (B, C, X, Y, Z) as a view of the voxel-major buffer, i.e. torch.channels_last_3d memory
-        # format: a transpose copy of the volume would cost more than the splat's feature work.
-        feat = feat.view(plan.batch_size, nx, ny, nz, channels).permute(0, 4, 1, 2, 3)
+        occ, feat, density, weight_sum = voxel_volumes(
+            ctx, plan.batch_size, plan.grid_shape, occ, feat, density, denom
+        )
         ctx.plan = plan
         ctx.weight_eps = weight_eps
         ctx.save_for_backward(
             means, precision, weight_scale, features, log_free, zero_factors, denom, occ, feat
         )
-        density, weight_sum = density.view(volume), denom.clone().view(volume)
-        ctx.mark_non_differentiable(density, weight_sum)
         return occ, feat, density, weight_sum
 
     @staticmethod
@@ -961,16 +945,16 @@ def _splat(
     box_scan=False, backend=None, weight_eps=RELEASE_WEIGHT_EPS,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
     """:func:`splat_with_footprints` plus density and weight sum (B, X, Y, Z), without gradients."""
-    bsz, num, channels = features.shape
     backend = _engine(resolve_backend(backend), means.device)
+    # The Triton engine reads bf16 / fp16 features as is (float32 sums); the others take the compute dtype.
+    half_in_float32 = features.dtype in (torch.float16, torch.bfloat16) and means.dtype == torch.float32
+    if not (backend == 'triton' and half_in_float32):
+        features = features.to(means.dtype)
+    inputs = SplatInputs(
+        means, precision, weight_scale, features, lo, size, grid_min, voxel_size, grid_shape, cutoff
+    )
     if backend == 'triton':
-        if features.dtype not in (torch.float16, torch.bfloat16) or means.dtype != torch.float32:
-            features = features.to(means.dtype)
-        return triton_engine.splat_triton(
-            means, precision, weight_scale, features, lo, size, grid_min, voxel_size, grid_shape, cutoff,
-            weight_eps=weight_eps,
-        )  # fmt: skip
-    features = features.to(means.dtype)
+        return triton_engine.splat_triton(inputs, weight_eps=weight_eps)
     if backend == 'cpp' and means.device.type != 'cpu':
         raise ValueError(
             f"gaussian_splat: backend 'cpp' is the fused CPU kernel; got tensors on {means.device}"
@@ -978,13 +962,5 @@ def _splat(
     kernel = None
     if backend != 'torch' and means.device.type == 'cpu':
         kernel = load_splat_kernel(required=backend == 'cpp')
-    cutoff = None if cutoff is None else float(cutoff)
-    plan = build_plan(means, lo, size, grid_min, voxel_size, grid_shape, cutoff, channels, box_scan, kernel)
-    return _GaussianSplatFunction.apply(
-        means.reshape(bsz * num, 3).contiguous(),
-        precision.reshape(bsz * num, 3, 3).contiguous(),
-        weight_scale.reshape(bsz * num).contiguous(),
-        features.reshape(bsz * num, channels).contiguous(),
-        plan,
-        float(weight_eps),
-    )
+    plan = build_plan(inputs, box_scan, kernel)
+    return _GaussianSplatFunction.apply(*inputs.flat_gaussians(), plan, float(weight_eps))

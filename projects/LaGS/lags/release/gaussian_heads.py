@@ -4,7 +4,7 @@ Official blocks, one entry per stream (``coarse``, ``fine``):
 
 * ``cls_decoder_gauss.<stream>.``, ``reg_decoder_gauss.<stream>.`` and ``emb_decoder_gauss.<stream>.``:
   the class / regression / embedding MLPs of one stream, which together become one
-  :class:`~lags.models.encoders.GaussianDecodingHead` (``decoder='mlp'``) as ``semantic_decoder``,
+  :class:`~lags.models.encoders.GaussianDecodingHead` (its three MLPs) as ``semantic_decoder``,
   ``geometry_decoder`` and ``feature_decoder``. The layer indices are the same (Linear at 0, 3, 6;
   LayerNorm at 1, 4 for cls/emb). Nothing is axis-ordered here: the regression output's centre offset
   and quaternion are in (x, y, z) and (w, x, y, z) order in both implementations.
@@ -28,8 +28,7 @@ _PARAM = r'(\d+)\.(weight|bias)'
 def convert_gaussian_head(
     cls_state: Mapping[str, Tensor], reg_state: Mapping[str, Tensor], emb_state: Mapping[str, Tensor]
 ) -> dict[str, Tensor]:
-    """One stream's three official decoders -> the state dict of a ``GaussianDecodingHead`` built with
-    ``decoder='mlp'``.
+    """One stream's three official decoders -> the state dict of a ``GaussianDecodingHead``.
 
     Args:
         cls_state: keys of ``cls_decoder_gauss.<stream>.`` without that prefix (``0.weight`` ...).

@@ -1,6 +1,5 @@
 """Key mapping of the released ST-Refiner (official ``st_reasoner.``, stage-2 checkpoints only) onto
-:class:`lags.models.tracking_heads.PFTrackSTReasoner` (held by ``PFTrackRefiner(variant='released')`` as
-``reasoner``).
+the learned parts of :class:`lags.models.tracking_heads.PFTrackRefiner` (its ``reasoner``).
 
 Official layout: three ``TemporalTransformer``\\ s (``hist_temporal_transformer``,
 ``spatial_transformer``, ``fut_temporal_transformer``), each ``decoder.layers.L.operations.K.op`` with
@@ -59,8 +58,7 @@ def convert_st_reasoner(state: Mapping[str, Tensor], *, prefix: str = 'reasoner.
     Args:
         state: the block's official state dict.
         prefix: prepended to our keys; the default ``'reasoner.'`` gives keys relative to
-            ``PFTrackRefiner(variant='released')`` (detector path ``refiner.``), ``''`` relative to
-            ``PFTrackSTReasoner`` itself.
+            ``PFTrackRefiner`` (detector path ``refiner.``), ``''`` relative to its ``reasoner``.
 
     Raises:
         ReleasedKeyError: an official key that has no counterpart.

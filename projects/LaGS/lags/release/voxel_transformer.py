@@ -107,7 +107,7 @@ def convert_encoder(
     parts: Mapping[str, Mapping[str, Tensor]], stream_order: Sequence[str] = ('fine', 'coarse')
 ) -> dict[str, Tensor]:
     """The released encoder's blocks -> the state dict of a :class:`LatentGaussianEncoder` built with
-    the released options (``transformer``, per-stream ``query_proj``, ``decoder='mlp'`` heads,
+    the released options (``transformer``, per-stream query projections and MLP heads,
     :class:`LaGSVoxelAggregateFuse` merge).
 
     Released -> ours (encoder-relative): ``gaussian_pyramid_projs.{s}`` -> ``query_projs.{i}``,

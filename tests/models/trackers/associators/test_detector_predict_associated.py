@@ -1,4 +1,5 @@
-"""``LaGS._predict_associated`` composes the single-frame merge and an associator (stubbed model)."""
+"""``LaGSAssociationTracker``: the single-frame merge, then the associator's ``track`` (stubbed
+model); the CTVIS clip loss (stubbed frames)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import torch
 from mmdet3d.registry import MODELS
 from mmdet3d.structures import Det3DDataSample
 
-from lags.models.detectors.lags import LaGS
+from lags.models.detectors import LaGSAssociationTracker
 
 from ._scenes import CAR, GRID, SHAPE, box_mask
 
@@ -19,11 +20,11 @@ class _StubModel:
     """Decodes two queries: query 1 (id 2 in the merge) is a car moving +1 voxel per frame."""
 
     def __init__(self, tracker):
-        self.runtime_tracker = tracker
+        self.tracker = tracker
         self.assoc_head = None  # MinVIS: the decoded queries themselves
         self.t = 0
 
-    def _forward_frame(self, imgs, samples):
+    def forward_frame(self, imgs, samples):
         queries = torch.zeros(1, 2, 4)
         queries[0, 1, 1] = 1.0
         return SimpleNamespace(decoder=dict(inst_queries=queries), encoder=SimpleNamespace(voxel_feats=None))
@@ -53,7 +54,7 @@ def test_predict_associated_gives_track_ids_to_the_merged_instances(name):
     model = _StubModel(MODELS.build(dict(type=name, grid=GRID)))
     ids = []
     for t in range(3):
-        result = LaGS._predict_associated(model, torch.zeros(1), [sample(t == 0)])
+        (result,), _ = LaGSAssociationTracker.predict_frame(model, torch.zeros(1), [sample(t == 0)])
         values = np.unique(result['pano_inst'].numpy())
         assert len(values) == 2 and values[0] == 0  # background and one instance
         ids.append(int(values[1]))
@@ -67,7 +68,7 @@ def test_predict_associated_gives_track_ids_to_the_merged_instances(name):
 def test_predict_associated_needs_batch_one():
     model = _StubModel(MODELS.build(dict(type='LaGSLCAAssociator', grid=GRID)))
     with pytest.raises(ValueError, match='one frame at a time'):
-        LaGS._predict_associated(model, torch.zeros(2), [sample(True), sample(False)])
+        LaGSAssociationTracker.predict_frame(model, torch.zeros(2), [sample(True), sample(False)])
 
 
 class _ClipStub:
@@ -84,12 +85,12 @@ class _ClipStub:
         self.queries = [torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([[0.0, 2.0], [5.0, 5.0]])]
         self.t = 0
 
-    def _forward_frame(self, imgs, samples):
+    def forward_frame(self, imgs, samples):
         out = SimpleNamespace(decoder=dict(inst_queries=self.queries[self.t][None]))
         self.t += 1
         return out
 
-    def _frame_losses(self, out, imgs, samples):
+    def frame_losses(self, out, samples):
         from lags.structures import NO_GT
 
         ids = torch.tensor([NO_GT if i < 0 else i for i in self.ASSIGNED[self.t - 1]])
@@ -99,9 +100,19 @@ class _ClipStub:
 def test_ctvis_clip_loss_contrasts_each_frame_with_the_others():
     import math
 
-    losses = LaGS._loss_clips_contrastive(_ClipStub(), torch.zeros(1, 2), [[object(), object()]])
+    losses = LaGSAssociationTracker.contrastive_loss(_ClipStub(), torch.zeros(1, 2), [[object(), object()]])
     assert losses['loss_x'].item() == pytest.approx(1.0)  # averaged over the frames
     # frame 0 anchors (ids 1, 2) vs frame 1 key (0, 2) id 2: anchor id 1 has no positive; anchor
     # id 2 = (0, 1) has k+ = (0, 2) (dot 2) and no negative -> no usable anchor, loss 0.
     # frame 1 anchor id 2 = (0, 2) vs keys (1, 0) id 1 (dot 0), (0, 1) id 2 (dot 2): log(1 + e^-2).
     assert losses['loss_assoc'].item() == pytest.approx((0.0 + math.log(1 + math.exp(-2.0))) / 2, rel=1e-6)
+
+
+def test_per_frame_gives_the_merged_instance_a_fresh_id_every_frame():
+    model = _StubModel(MODELS.build(dict(type='LaGSPerFrameAssociator', grid=GRID)))
+    ids = []
+    for t in range(3):
+        (result,), _ = LaGSAssociationTracker.predict_frame(model, torch.zeros(1), [sample(t == 0)])
+        ids += result['tracks'].ids.tolist()
+        assert set(np.unique(result['pano_inst'].numpy()).tolist()) == {0, ids[-1]}
+    assert ids == [1, 2, 3]  # never repeated, not even across the sequence start

@@ -56,6 +56,8 @@ class LaGSDualStreamTrackingHead(BaseModule):
         clamp_voxel_reference_points: clamp the volume-normalised references to the volume.
         perspective_embedding: config of the image 3-D (perspective) position embedding.
         cls_prior_prob: initial foreground probability of the class logits (focal-loss prior).
+        with_keypoint_attn: cross-attend to the coarse Gaussians (keypoints); False for an encoder
+            without Gaussians (the COTR ablation), which drops that block and ``keypoint_pos_mlp``.
     """
 
     def __init__(
@@ -126,19 +128,15 @@ class LaGSDualStreamTrackingHead(BaseModule):
         )
         self.input_proj = nn.Conv2d(in_channels, embed_dims, kernel_size=1)
 
-        layer_cfg = dict(
-            embed_dims=embed_dims,
-            num_heads=num_heads,
-            ffn_dims=ffn_dims,
-            deform_heads=deform_heads,
-            deform_points=deform_points,
-            with_gaussian_attn=with_keypoint_attn,
-            dropout=dropout,
-            op_order='released',
-            voxel_attn_cfg=dict(offset_unit=0.5, value_proj_bias=True),
-        )
-        self.sem_layers = nn.ModuleList([TrackOccDecoderLayer(**layer_cfg) for _ in range(num_layers)])
-        self.inst_layers = nn.ModuleList([TrackOccDecoderLayer(**layer_cfg) for _ in range(num_layers)])
+        def stream() -> nn.ModuleList:
+            sizes = (embed_dims, num_heads, ffn_dims, deform_heads, deform_points)
+            return nn.ModuleList(
+                TrackOccDecoderLayer(*sizes, with_gaussian_attn=with_keypoint_attn, dropout=dropout)
+                for _ in range(num_layers)
+            )
+
+        self.sem_layers = stream()
+        self.inst_layers = stream()
 
         self.inst_mask_head = LaGSQueryMLP(embed_dims, embed_dims, head_hidden_layers)
         self.sem_mask_head = LaGSQueryMLP(embed_dims, embed_dims, head_hidden_layers)

@@ -1,3 +1,16 @@
-from .lags import LaGS
+"""The LaGS detectors: single frame (:class:`LaGS`), tracking by attention (:class:`LaGSTracking`)
+and the association baselines (:class:`LaGSAssociationTracker`)."""
 
-__all__ = ['LaGS']
+from .common import SINGLE_FRAME_MODULES, FrozenModulesMixin, LaGSFrameOutput
+from .lags import LaGS
+from .lags_association import LaGSAssociationTracker
+from .lags_tracking import LaGSTracking
+
+__all__ = [
+    'SINGLE_FRAME_MODULES',
+    'FrozenModulesMixin',
+    'LaGS',
+    'LaGSAssociationTracker',
+    'LaGSFrameOutput',
+    'LaGSTracking',
+]

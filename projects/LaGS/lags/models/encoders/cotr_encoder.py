@@ -109,8 +109,6 @@ class COTREncoder(BaseModule):
         compact = x.transpose(1, 2).reshape(b, c, *shape)
         return EncoderOutput(voxel_feats=self.merge(compact, pyramid))
 
-    def loss(
-        self, encoder_out: EncoderOutput, voxel_semantics: Tensor, mask_camera: Tensor
-    ) -> dict[str, Tensor]:
+    def loss(self, encoder_out: EncoderOutput, batch_data_samples: Sequence) -> dict[str, Tensor]:
         """The dense baseline has no auxiliary encoder loss: an empty dict."""
         return {}

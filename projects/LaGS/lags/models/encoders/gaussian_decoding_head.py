@@ -12,8 +12,6 @@ from torch import Tensor, nn
 from ...structures import GridSpec
 from ..layers.query_mlp import LaGSQueryMLP
 
-#: ``decoder`` choices: one LayerNorm then a linear layer per output, or three MLP decoders (released).
-DECODER_KINDS = ('linear', 'mlp')
 #: Coordinate frames of ``coords``: metres in the grid frame, or [0, 1] over the grid range.
 COORD_FRAMES = ('metres', 'unit')
 #: Split of the geometry decoder's output: centre offset, scale, quaternion (w, x, y, z), opacity.
@@ -34,15 +32,11 @@ class GaussianDecodingHead(BaseModule):
     * auxiliary semantic logits over ``num_sem_classes`` (the occupied classes; free space is
       ``1 - occupancy``, see :class:`GaussianSemanticLoss`).
 
-    Two layouts (``decoder``):
-
-    * ``'linear'`` (default): a shared LayerNorm, then one linear layer per output. The offset starts
-      at zero and the rotation at the identity.
-    * ``'mlp'`` (the released model): three MLPs of ``num_hidden_layers`` hidden layers
-      (:class:`~lags.models.layers.LaGSQueryMLP`): ``semantic_decoder`` (LayerNorm;
-      -> ``num_sem_classes``, last bias at the prior ``semantic_prior``), ``geometry_decoder`` (no
-      norm; -> 11 = offset 3, scale 3, quaternion 4, opacity 1) and ``feature_decoder`` (LayerNorm;
-      -> ``feat_channels``).
+    The released layout: three MLPs of ``num_hidden_layers`` hidden layers
+    (:class:`~lags.models.layers.LaGSQueryMLP`): ``semantic_decoder`` (LayerNorm;
+    -> ``num_sem_classes``, last bias at the prior ``semantic_prior``), ``geometry_decoder`` (no
+    norm; -> 11 = offset 3, scale 3, quaternion 4, opacity 1) and ``feature_decoder`` (LayerNorm;
+    -> ``feat_channels``).
 
     Args:
         grid (GridSpec | Mapping): the voxel grid whose range bounds the centres.
@@ -50,12 +44,12 @@ class GaussianDecodingHead(BaseModule):
         feat_channels (int): channels of e_i (paper: 256).
         num_sem_classes (int): semantic logits per Gaussian (nuScenes: 17 non-free classes; Waymo 15).
         scale_range (Sequence[float]): (s_min, s_max) metres (paper: fine 0.1-1.5, coarse 1.0-3.0).
-        decoder (str): ``'linear'`` or ``'mlp'`` (see above).
-        num_hidden_layers (int): hidden layers of each ``'mlp'`` decoder (released: 2).
-        semantic_prior (float | None): ``'mlp'`` only: the last semantic bias starts at
-            ``-log((1 - p) / p)`` (released: 0.01); None keeps PyTorch's default initialisation.
-        coord_frame (str): what ``coords`` holds: ``'metres'`` (default) in the grid frame, or
-            ``'unit'``: [0, 1] over the grid range (the released model's query coordinates).
+        num_hidden_layers (int): hidden layers of each decoder MLP (released: 2).
+        semantic_prior (float | None): the last semantic bias starts at ``-log((1 - p) / p)``
+            (released: 0.01); None keeps PyTorch's default initialisation.
+        coord_frame (str): what ``coords`` holds: ``'metres'`` (default; the encoder's sampled voxel
+            centres) in the grid frame, or ``'unit'``: [0, 1] over the grid range (the released
+            model's query coordinates, as its Gaussian-head fixtures give them).
         range_in_float32 (bool): build the grid range in float32 and cast it to the dtype of ``coords``
             (default; what the float32 model and the released code, whose range tensor is float32,
             compute); False: build it in the dtype of ``coords`` (a float64 run then sees 5.4, not
@@ -69,7 +63,6 @@ class GaussianDecodingHead(BaseModule):
         feat_channels: int = 256,
         num_sem_classes: int = 17,
         scale_range: Sequence[float] = (0.1, 1.5),
-        decoder: str = 'linear',
         num_hidden_layers: int = 2,
         semantic_prior: float | None = 0.01,
         coord_frame: str = 'metres',
@@ -79,58 +72,26 @@ class GaussianDecodingHead(BaseModule):
         super().__init__(init_cfg=init_cfg)
         if len(scale_range) != 2 or not 0 < scale_range[0] < scale_range[1]:
             raise ValueError(f'scale_range must be (s_min, s_max) with 0 < s_min < s_max, got {scale_range}')
-        if decoder not in DECODER_KINDS:
-            raise ValueError(f'decoder must be one of {DECODER_KINDS}, got {decoder!r}')
         if coord_frame not in COORD_FRAMES:
             raise ValueError(f'coord_frame must be one of {COORD_FRAMES}, got {coord_frame!r}')
         if semantic_prior is not None and not 0 < semantic_prior < 1:
             raise ValueError(f'semantic_prior must be in (0, 1) or None, got {semantic_prior}')
         self.scale_range = (float(scale_range[0]), float(scale_range[1]))
         self.grid = GridSpec.coerce(grid)
-        self.decoder = decoder
         self.coord_frame = coord_frame
         self.range_in_float32 = bool(range_in_float32)
-        if decoder == 'linear':
-            self._build_linear(embed_dims, feat_channels, num_sem_classes)
-        else:
-            if num_hidden_layers < 0:
-                raise ValueError(
-                    f'GaussianDecodingHead: num_hidden_layers must be >= 0, got {num_hidden_layers}'
-                )
-            self.semantic_decoder = LaGSQueryMLP(embed_dims, num_sem_classes, num_hidden_layers, True)
-            self.geometry_decoder = LaGSQueryMLP(embed_dims, sum(GEOMETRY_SPLIT), num_hidden_layers, False)
-            self.feature_decoder = LaGSQueryMLP(embed_dims, feat_channels, num_hidden_layers, True)
-            if semantic_prior is not None:
-                bias = -math.log((1.0 - semantic_prior) / semantic_prior)
-                nn.init.constant_(self.semantic_decoder[-1].bias, bias)
-
-    def _build_linear(self, embed_dims: int, feat_channels: int, num_sem_classes: int) -> None:
-        self.norm = nn.LayerNorm(embed_dims)
-        self.offset = nn.Linear(embed_dims, 3)
-        self.scale = nn.Linear(embed_dims, 3)
-        self.rotation = nn.Linear(embed_dims, 4)
-        self.opacity = nn.Linear(embed_dims, 1)
-        self.feature = nn.Linear(embed_dims, feat_channels)
-        self.semantic = nn.Linear(embed_dims, num_sem_classes)
-        nn.init.zeros_(self.offset.weight)
-        nn.init.zeros_(self.offset.bias)
-        nn.init.zeros_(self.rotation.weight)
-        self.rotation.bias.data = torch.tensor([1.0, 0.0, 0.0, 0.0])
+        if num_hidden_layers < 0:
+            raise ValueError(f'GaussianDecodingHead: num_hidden_layers must be >= 0, got {num_hidden_layers}')
+        self.semantic_decoder = LaGSQueryMLP(embed_dims, num_sem_classes, num_hidden_layers, True)
+        self.geometry_decoder = LaGSQueryMLP(embed_dims, sum(GEOMETRY_SPLIT), num_hidden_layers, False)
+        self.feature_decoder = LaGSQueryMLP(embed_dims, feat_channels, num_hidden_layers, True)
+        if semantic_prior is not None:
+            bias = -math.log((1.0 - semantic_prior) / semantic_prior)
+            nn.init.constant_(self.semantic_decoder[-1].bias, bias)
 
     def raw_outputs(self, query: Tensor, feature_query: Tensor | None = None) -> dict[str, Tensor]:
         """The undecoded outputs: ``offset`` (B, G, 3), ``scale`` (B, G, 3) and ``rotation`` (B, G, 4)
         pre-activation, ``opacity`` (B, G, 1) logit, ``features`` and ``semantic_logits``."""
-        if self.decoder == 'linear':
-            x = self.norm(query)
-            xf = x if feature_query is None else self.norm(feature_query)
-            return dict(
-                offset=self.offset(x),
-                scale=self.scale(x),
-                rotation=self.rotation(x),
-                opacity=self.opacity(x),
-                features=self.feature(xf),
-                semantic_logits=self.semantic(x),
-            )
         offset, scale, rotation, opacity = self.geometry_decoder(query).split(GEOMETRY_SPLIT, dim=-1)
         return dict(
             offset=offset,

@@ -13,85 +13,94 @@ from torch import Tensor, nn
 from ...ops.serialize import serialize
 from ...structures import GridSpec
 from ..utils import inject_shared
+from ..utils.sample_meta import stack_field
 from .encoder_output import EncoderOutput, Gaussians
 
-#: Keys every stream config must give (``layer`` only without a ``transformer``).
-STREAM_KEYS = ('level', 'in_channels', 'num_points', 'scale_range', 'layer')
-#: Keys a stream config may give besides those.
+#: Keys every stream config must give.
+STREAM_KEYS = ('level', 'in_channels', 'num_points', 'scale_range')
+#: Keys a stream config may give besides those (overrides of its sampler, head and query projection).
 OPTIONAL_STREAM_KEYS = ('sampler', 'head', 'query_proj')
 #: What the decoder's keypoint features / positions are (``keypoint_feats`` / ``keypoint_coords``).
-KEYPOINT_FEATS = ('query', 'features')
-KEYPOINT_COORDS = ('means', 'sampled')
+KEYPOINT_FEATS = ('features', 'query')
+KEYPOINT_COORDS = ('sampled', 'means')
 #: Per-Gaussian outputs of every stream's GaussianDecodingHead, concatenated over the streams.
 GAUSSIAN_KEYS = ('means', 'scales', 'rotations', 'opacities', 'features', 'semantic_logits')
+#: The release's query serialisation before the transformer.
+RELEASED_SERIALIZATION = dict(depth=8, order='hilbert')
 
 
 @MODELS.register_module()
 class LatentGaussianEncoder(BaseModule):
-    """Voxel pyramid -> latent Gaussian streams -> transformer -> Gaussians -> splat -> U-Net merge -> V.
+    """Voxel pyramid -> latent Gaussian streams -> transformer -> Gaussians -> splat -> merge -> V.
 
     Per stream s (``streams[name]``): :class:`VoxelToGaussianSampler` draws ``num_points``
-    voxels of pyramid level ``level``, a linear layer lifts their features to C, and a Fourier
-    embedding of their voxel centres is the positional term. Each of ``num_layers`` layers runs every
-    stream's own layer (``layer`` config: :class:`LaGSFineStreamLayer` or
-    :class:`LaGSCoarseStreamLayer`) and then, with more than one stream, :class:`SMSALayer`. Every
-    stream has its own :class:`GaussianDecodingHead` (``scale_range``); the Gaussians of all streams
-    are concatenated and splatted once (:class:`GaussianSplatter`) with features
-    ``[e_i, softmax(semantic_logits_i)]``, and :class:`VoxelUNetMerge` fuses the splatted features with
-    the pyramid into V.
+    voxels of pyramid level ``level``, :class:`GaussianQueryProjection` lifts their features to C, and
+    the queries are ordered along a space-filling curve (``serialize_queries``). The released
+    :class:`LaGSHierarchicalGaussianTransformer` (``transformer``) refines them in ``num_layers``
+    layers: with two streams the coarse stream (``coarse_stream``) runs the coarse ops, the other the
+    fine ops, and :class:`SMSALayer` attends across both; with one stream it runs the fine ops only.
+    Every stream has its own :class:`GaussianDecodingHead` (``scale_range``); the Gaussians of all
+    streams are concatenated and splatted once (:class:`GaussianSplatter`) with features
+    ``[e_i, softmax(semantic_logits_i)]``, and the merge (released: :class:`LaGSVoxelAggregateFuse`)
+    fuses the splatted features with the pyramid into V.
 
     Ablations are config edits of one key: ``streams.fine.num_points=4096``; a single stream is
-    ``streams=dict(_delete_=True, fine=dict(...))`` (with ``decoder.with_gaussian_attn=False``, checked
-    when the detector is built); ``num_layers`` 1/2/4 (see ``configs/ablations/``).
+    ``streams=dict(_delete_=True, fine=dict(...))`` with ``coarse_stream=None`` (and
+    ``decoder.with_gaussian_attn=False``, checked when the detector is built); ``num_layers`` 1/2/4
+    (see ``configs/ablations/``).
 
     Args:
         streams (Mapping[str, dict]): stream name -> config, in stream order (paper: ``fine``, 8192
             points from V0, then ``coarse``, 512 points from V2). Per stream: ``level`` (pyramid
-            index), ``in_channels``, ``num_points``, ``scale_range`` (s_min, s_max) m, ``layer`` (module
-            config), optional ``sampler`` (overrides of :class:`VoxelToGaussianSampler`, e.g.
-            ``test_mode='topk'``) and ``head`` (overrides of :class:`GaussianDecodingHead`).
+            index), ``in_channels``, ``num_points``, ``scale_range`` (s_min, s_max) m, optional
+            ``sampler`` (overrides of :class:`VoxelToGaussianSampler`, e.g. ``test_mode='topk'``),
+            ``head`` (overrides of :class:`GaussianDecodingHead`) and ``query_proj`` (overrides of
+            :class:`GaussianQueryProjection`).
         grid (GridSpec | dict): the voxel grid (the detector fills it in from ``model.grid``).
         num_layers (int): encoder depth (paper: 4).
         embed_dims (int): C (paper: 256).
         num_classes (int): semantic classes including free (nuScenes: 18).
         free_class (int | None): label of free space (nuScenes: 17); Gaussians only predict the
             others, free is 1 - occupancy. None: Gaussians predict all classes.
-        img_levels (Sequence[int]): indices of the FPN levels passed to the layers (paper V99: (0,));
-            their count is the layers' ``num_levels``.
-        use_smsa (bool): interleave :class:`SMSALayer` after every layer (only with > 1 stream).
-        smsa (dict | None): :class:`SMSALayer` overrides.
-        pos_embed (dict | None): :class:`LaGSFourierPositionalEncoding` overrides.
+        img_levels (Sequence[int]): indices of the FPN levels passed to the transformer (V99: (0,),
+            R50: (0, 1, 2, 3)); their count must be the transformer's ``img_channels``.
+        transformer (dict | None): overrides of :class:`LaGSHierarchicalGaussianTransformer` (the
+            released ``voxel_transformer``; heads, widths, image channels). ``embed_dims``,
+            ``num_layers``, ``point_range`` (the grid range) and ``stream_names`` (``(coarse_stream,
+            other)`` with two streams, ``(name,)`` with one) are this encoder's.
         splatter (dict | None): :class:`GaussianSplatter` overrides (e.g. ``cutoff``).
-        merge (dict | None): :class:`VoxelUNetMerge` overrides.
+        merge (dict | None): merge config (default type :class:`LaGSVoxelAggregateFuse`, the
+            release's; ``main_channels`` is ``embed_dims``).
         loss_semantic (dict | None): :class:`GaussianSemanticLoss` config; None: no auxiliary loss.
-        coarse_stream (str | None): name of the stream whose refined features the decoder
-            cross-attends to; default: the last stream when there are several, none with one stream.
-        transformer (dict | None): a two-stream transformer config (e.g.
-            :class:`LaGSHierarchicalGaussianTransformer`, the released encoder's ``voxel_transformer``)
-            that replaces the per-stream ``layer`` s and the SMSA loop; ``embed_dims`` and
-            ``num_layers`` are shared, its stream names must be this encoder's. The streams then need
-            no ``layer`` key. None (default): the per-stream layers.
+        coarse_stream (str | None): the stream that runs the transformer's coarse ops (two streams)
+            and whose Gaussians the decoder cross-attends to; default: the last stream when there
+            are several, none with one stream.
         decode_layer (int): index of the layer whose queries give the Gaussians' geometry and logits;
-            the features e_i always come from the last layer (released: -2, the penultimate; default
-            -1, everything from the last layer).
-        splat_semantics (bool): splat ``[e_i, softmax(logits_i)]`` (default) or only e_i (released);
-            without it ``semantic_probs`` is None and ``loss_semantic`` is not allowed.
-        keypoint_feats (str): the coarse stream's features for the decoder: ``'query'`` (refined
-            queries, default) or ``'features'`` (the decoded e_i, released).
+            the features e_i always come from the last layer. Default -2, the release's penultimate
+            layer; -1 is the paper text's reading (everything from the last layer) and the only choice
+            of the one-layer ablation.
+        splat_semantics (bool): splat ``[e_i, softmax(logits_i)]`` (default, paper configs: the
+            Gaussian semantic loss reads the splatted probabilities) or only e_i (the released
+            voxel transformer's output, which its parity fixture compares); without it
+            ``semantic_probs`` is None and ``loss_semantic`` is not allowed.
+        keypoint_feats (str): the coarse stream's features for the decoder: ``'features'`` (the
+            decoded e_i, released, default) or ``'query'`` (the refined queries, the paper text).
         keypoint_coords (str): the coarse stream's positions for the decoder (``coarse_means``):
-            ``'means'`` (decoded centres, default) or ``'sampled'`` (the sampled voxel centres the
-            queries started from, released); metres either way.
-        serialize_queries (dict | None): order every stream's sampled queries along a space-filling
-            curve before the layers: ``dict(depth=8, order='hilbert')`` (released; the cell of a
-            point is ``floor(coords01 * 2**depth)``); None (default): sampling order.
+            ``'sampled'`` (the sampled voxel centres the queries started from, released, default) or
+            ``'means'`` (the decoded centres, the paper text); metres either way.
+        serialize_queries (dict | None): the space-filling curve every stream's sampled queries are
+            ordered along before the transformer (its fine self-attention is a band over that
+            order): ``depth`` and ``order`` of :func:`lags.ops.serialize.serialize` (the cell of a
+            point is ``floor(coords01 * 2**depth)``); None: the release's ``dict(depth=8,
+            order='hilbert')``; a partial dict overrides those keys.
         loss_voxel (dict | None): dense voxel loss on the merge's ``predict_semantics`` logits
             (``forward(logits (B, K, X, Y, Z), labels (B, X, Y, Z), mask (B, X, Y, Z)) -> scalar``);
             needs a merge with ``predict_semantics``. None (default): none.
 
     Official module paths (released checkpoints) of each family, relative to this encoder:
-    ``gaussian_pyramid_projs.{s}`` -> ``query_projs.{i}`` (stream i = s, with ``query_proj``
-    configs), ``voxel_transformer`` -> ``transformer``, ``{cls,reg,emb}_decoder_gauss.{s}`` ->
-    ``heads.{i}``, ``voxel_aggregate`` / ``voxel_fuse`` / ``voxel_predictor`` -> ``merge``.
+    ``gaussian_pyramid_projs.{s}`` -> ``query_projs.{i}`` (stream i = s), ``voxel_transformer`` ->
+    ``transformer``, ``{cls,reg,emb}_decoder_gauss.{s}`` -> ``heads.{i}``, ``voxel_aggregate`` /
+    ``voxel_fuse`` / ``voxel_predictor`` -> ``merge``.
     """
 
     def __init__(
@@ -103,18 +112,15 @@ class LatentGaussianEncoder(BaseModule):
         num_classes: int = 18,
         free_class: int | None = 17,
         img_levels: Sequence[int] = (0,),
-        use_smsa: bool = True,
-        smsa: dict | None = None,
-        pos_embed: dict | None = None,
+        transformer: dict | None = None,
         splatter: dict | None = None,
         merge: dict | None = None,
         loss_semantic: dict | None = None,
         coarse_stream: str | None = None,
-        transformer: dict | None = None,
-        decode_layer: int = -1,
+        decode_layer: int = -2,
         splat_semantics: bool = True,
-        keypoint_feats: str = 'query',
-        keypoint_coords: str = 'means',
+        keypoint_feats: str = 'features',
+        keypoint_coords: str = 'sampled',
         serialize_queries: dict | None = None,
         loss_voxel: dict | None = None,
         init_cfg: dict | None = None,
@@ -127,12 +133,17 @@ class LatentGaussianEncoder(BaseModule):
                 f'got {streams!r}'
             )
         streams = {str(name): copy.deepcopy(dict(st)) for name, st in streams.items()}
+        if len(streams) > 2:
+            raise ValueError(f'the transformer takes one or two streams, got {sorted(streams)}')
         if num_layers < 1:
             raise ValueError(f'num_layers must be >= 1, got {num_layers}')
         if free_class is not None and not 0 <= free_class < num_classes:
             raise ValueError(f'free_class={free_class} is not a class in [0, {num_classes})')
         if not -num_layers <= decode_layer < num_layers:
-            raise ValueError(f'decode_layer={decode_layer} is not a layer index of {num_layers} layers')
+            raise ValueError(
+                f'decode_layer={decode_layer} is not a layer index of {num_layers} layers '
+                '(one layer: decode_layer=-1)'
+            )
         if keypoint_feats not in KEYPOINT_FEATS or keypoint_coords not in KEYPOINT_COORDS:
             raise ValueError(
                 f'keypoint_feats must be one of {KEYPOINT_FEATS} and keypoint_coords one of '
@@ -140,17 +151,21 @@ class LatentGaussianEncoder(BaseModule):
             )
         if loss_semantic is not None and not splat_semantics:
             raise ValueError('loss_semantic needs the splatted semantics (splat_semantics=True)')
-        required = set(STREAM_KEYS) - ({'layer'} if transformer is not None else set())
         for name, st in streams.items():
-            missing = required - set(st)
+            missing = set(STREAM_KEYS) - set(st)
             unknown = set(st) - set(STREAM_KEYS) - set(OPTIONAL_STREAM_KEYS)
-            if transformer is not None and 'layer' in st:
-                unknown.add('layer (a transformer replaces the stream layers)')
             if missing or unknown:
                 raise ValueError(
                     f'streams.{name}: missing {sorted(missing)}, unknown {sorted(unknown)} '
                     f'(got keys {sorted(st)})'
                 )
+        serialize_queries = dict(RELEASED_SERIALIZATION, **(serialize_queries or {}))
+        if set(serialize_queries) != set(RELEASED_SERIALIZATION):
+            raise ValueError(
+                f'serialize_queries takes the keys {sorted(RELEASED_SERIALIZATION)}, '
+                f'got {sorted(serialize_queries)}'
+            )
+        self.serialize_queries = serialize_queries
         self.grid = GridSpec.coerce(grid)
         self.stream_names = tuple(streams)
         stream_cfgs = list(streams.values())
@@ -164,7 +179,6 @@ class LatentGaussianEncoder(BaseModule):
         self.splat_semantics = splat_semantics
         self.keypoint_feats = keypoint_feats
         self.keypoint_coords = keypoint_coords
-        self.serialize_queries = None if serialize_queries is None else dict(serialize_queries)
         if coarse_stream is None and num_streams > 1:
             coarse_stream = self.stream_names[-1]
         if coarse_stream is not None and coarse_stream not in self.stream_names:
@@ -181,62 +195,37 @@ class LatentGaussianEncoder(BaseModule):
             )
             for st in stream_cfgs
         )
-        # ``query_proj`` configs (the released MLP) go to ``query_projs``; the default Linear keeps
-        # its historical name ``input_projs`` (existing checkpoints).
-        if any('query_proj' in st for st in stream_cfgs):
-            self.query_projs = nn.ModuleList(
-                MODELS.build(
-                    inject_shared(
-                        st.get('query_proj'),
-                        'GaussianQueryProjection',
-                        in_channels=st['in_channels'],
-                        embed_dims=embed_dims,
-                    )
-                )
-                for st in stream_cfgs
-            )
-        else:
-            self.input_projs = nn.ModuleList(nn.Linear(st['in_channels'], embed_dims) for st in stream_cfgs)
-        self.transformer = None
-        self.smsa = None
-        if transformer is not None:
-            self.transformer = MODELS.build(
+        self.query_projs = nn.ModuleList(
+            MODELS.build(
                 inject_shared(
-                    transformer,
-                    'LaGSHierarchicalGaussianTransformer',
+                    st.get('query_proj'),
+                    'GaussianQueryProjection',
+                    in_channels=st['in_channels'],
                     embed_dims=embed_dims,
-                    num_layers=num_layers,
-                    point_range=tuple(self.grid.range),
                 )
             )
-            num_img = len(getattr(self.transformer, 'img_projs', self.img_levels))
-            if num_img != len(self.img_levels):
-                raise ValueError(
-                    f'the transformer takes {num_img} image levels, img_levels gives {len(self.img_levels)}'
-                )
-            names = tuple(getattr(self.transformer, 'stream_names', ()))
-            if sorted(names) != sorted(self.stream_names):
-                raise ValueError(
-                    f'transformer streams {names} are not the encoder streams {self.stream_names}'
-                )
+            for st in stream_cfgs
+        )
+        # The transformer's stream order is (coarse, fine); one stream is the fine stream alone.
+        if num_streams == 2:
+            fine_name = next(n for n in self.stream_names if n != coarse_stream)
+            transformer_streams = (coarse_stream, fine_name)
         else:
-            self.pos_embed = MODELS.build(
-                inject_shared(pos_embed, 'LaGSFourierPositionalEncoding', embed_dims=embed_dims, grid=grid)
+            transformer_streams = self.stream_names
+        self.transformer = MODELS.build(
+            inject_shared(
+                transformer,
+                'LaGSHierarchicalGaussianTransformer',
+                embed_dims=embed_dims,
+                num_layers=num_layers,
+                point_range=tuple(self.grid.range),
+                stream_names=transformer_streams,
             )
-            # Stream layers are swappable types: only the fine layer serialises points over the grid.
-            layer_shared = {'embed_dims': embed_dims, 'num_levels': len(self.img_levels), '?grid': grid}
-            self.layers = nn.ModuleList(
-                nn.ModuleList(MODELS.build(inject_shared(st['layer'], **layer_shared)) for st in stream_cfgs)
-                for _ in range(num_layers)
-            )
-        if transformer is None and num_streams > 1 and use_smsa:
-            self.smsa = nn.ModuleList(
-                MODELS.build(
-                    inject_shared(
-                        smsa, 'SMSALayer', num_streams=num_streams, embed_dims=embed_dims, grid=grid
-                    )
-                )
-                for _ in range(num_layers)
+        )
+        num_img = len(getattr(self.transformer, 'img_projs', self.img_levels))
+        if num_img != len(self.img_levels):
+            raise ValueError(
+                f'the transformer takes {num_img} image levels, img_levels gives {len(self.img_levels)}'
             )
         self.heads = nn.ModuleList(
             MODELS.build(
@@ -253,7 +242,7 @@ class LatentGaussianEncoder(BaseModule):
             for st in stream_cfgs
         )
         self.splatter = MODELS.build(inject_shared(splatter, 'GaussianSplatter', grid=grid))
-        self.merge = MODELS.build(inject_shared(merge, 'VoxelUNetMerge', main_channels=embed_dims))
+        self.merge = MODELS.build(inject_shared(merge, 'LaGSVoxelAggregateFuse', main_channels=embed_dims))
         self.loss_semantic = None
         if loss_semantic is not None:
             self.loss_semantic = MODELS.build(
@@ -294,7 +283,7 @@ class LatentGaussianEncoder(BaseModule):
             img_shape (Sequence[int]): (H_img, W_img) pixels.
             generator (torch.Generator | None): randomness of the voxel sampling.
             img_padding (Sequence[int]): (left, right, top, bottom) padding pixels of the images
-                (only the ``transformer`` uses it, for its image position encoding).
+                (for the transformer's image position encoding).
 
         Returns:
             EncoderOutput: V, occupancy (eq. (1)), splatted semantic probabilities, the concatenated
@@ -308,18 +297,14 @@ class LatentGaussianEncoder(BaseModule):
         if len(img_feats) <= max(self.img_levels):
             raise ValueError(f'img_feats has {len(img_feats)} levels, img_levels asks for {self.img_levels}')
         imgs = [img_feats[i] for i in self.img_levels]
-        projs = self.query_projs if hasattr(self, 'query_projs') else self.input_projs
         queries, coords = [], []
         for s, level in enumerate(self.stream_levels):
             sample = self.samplers[s](pyramid[level], generator=generator)
-            queries.append(projs[s](sample['feats']))
-            coords.append(sample['coords'].to(queries[-1].dtype))
-        if self.serialize_queries is not None:
-            queries, coords = map(list, zip(*(self._serialize(q, c) for q, c in zip(queries, coords))))
-        if self.transformer is not None:
-            per_layer = self._run_transformer(queries, coords, imgs, lidar2img, img_shape, img_padding)
-        else:
-            per_layer = self._run_layers(queries, coords, imgs, lidar2img, img_shape)
+            query = self.query_projs[s](sample['feats'])
+            query, coord = self._serialize(query, sample['coords'].to(query.dtype))
+            queries.append(query)
+            coords.append(coord)
+        per_layer = self._run_transformer(queries, coords, imgs, lidar2img, img_shape, img_padding)
         queries = [q[-1] for q in per_layer]
         per_stream = [
             head(
@@ -373,35 +358,18 @@ class LatentGaussianEncoder(BaseModule):
     def _serialize(self, query: Tensor, coords: Tensor) -> tuple[Tensor, Tensor]:
         """Sorts one stream's (B, P, C) queries and (B, P, 3) metric coordinates along the curve of
         ``serialize_queries`` (cells ``floor(coords01 * 2**depth)``; ties keep the sampling order)."""
-        depth = int(self.serialize_queries.get('depth', 8))
-        order = self.serialize_queries.get('order', 'hilbert')
+        depth, order = int(self.serialize_queries['depth']), self.serialize_queries['order']
         cells = (self.grid.normalise(coords) * (1 << depth)).long().clamp(0, (1 << depth) - 1)
         codes = serialize(cells.reshape(-1, 3), depth, order).view(cells.shape[:-1])
         perm = torch.argsort(codes, dim=1, stable=True)
         query = query.gather(1, perm[..., None].expand(-1, -1, query.shape[-1]))
         return query, coords.gather(1, perm[..., None].expand(-1, -1, 3))
 
-    def _run_layers(
-        self, queries: list[Tensor], coords: list[Tensor], imgs, lidar2img: Tensor, img_shape
-    ) -> list[list[Tensor]]:
-        """The per-stream layers (+ SMSA); per stream the list of every layer's (B, P, C) output."""
-        poses = [self.pos_embed(c) for c in coords]
-        per_layer: list[list[Tensor]] = [[] for _ in queries]
-        for lvl, stream_layers in enumerate(self.layers):
-            queries = [
-                layer(q, p, c, imgs, lidar2img, img_shape)
-                for layer, q, p, c in zip(stream_layers, queries, poses, coords)
-            ]
-            if self.smsa is not None:
-                queries = self.smsa[lvl](queries, poses, coords)
-            for s, q in enumerate(queries):
-                per_layer[s].append(q)
-        return per_layer
-
     def _run_transformer(
         self, queries: list[Tensor], coords: list[Tensor], imgs, lidar2img: Tensor, img_shape, img_padding
     ) -> list[list[Tensor]]:
-        """The two-stream ``transformer`` on [0, 1]-normalised coordinates."""
+        """The ``transformer`` on [0, 1]-normalised coordinates; per stream the list of every layer's
+        (B, P, C) output."""
         names = self.stream_names
         out = self.transformer(
             img_feats=imgs,
@@ -414,20 +382,23 @@ class LatentGaussianEncoder(BaseModule):
         )
         return [list(out[n].unbind(1)) for n in names]
 
-    def loss(
-        self, encoder_out: EncoderOutput, voxel_semantics: Tensor, mask_camera: Tensor
-    ) -> dict[str, Tensor]:
-        """Auxiliary Gaussian semantic loss (empty dict when ``loss_semantic`` is None).
+    def loss(self, encoder_out: EncoderOutput, batch_data_samples: Sequence) -> dict[str, Tensor]:
+        """Auxiliary Gaussian semantic loss and dense voxel loss (empty dict when neither is set).
 
         Args:
             encoder_out (EncoderOutput): output of :meth:`forward`.
-            voxel_semantics (Tensor): (B, X, Y, Z) long Occ3D labels.
-            mask_camera (Tensor): (B, X, Y, Z) bool visible mask.
+            batch_data_samples (Sequence[Det3DDataSample]): B samples with ``gt_pano_sem`` (X, Y, Z)
+                Occ3D labels and ``mask_camera`` (X, Y, Z) visible mask (``LaGSLoadOccPanopticGT``).
 
         Returns:
             dict[str, Tensor]: ``loss_gaussian_sem`` and, with ``loss_voxel``, ``loss_voxel``
             (scalars, weighted).
         """
+        if self.loss_semantic is None and self.loss_voxel is None:
+            return {}
+        dev = encoder_out.voxel_feats.device
+        voxel_semantics = stack_field(batch_data_samples, 'gt_pano_sem', dev, 'LaGSLoadOccPanopticGT').long()
+        mask_camera = stack_field(batch_data_samples, 'mask_camera', dev, 'LaGSLoadOccPanopticGT').bool()
         losses = {}
         if self.loss_semantic is not None:
             losses['loss_gaussian_sem'] = self.loss_semantic(

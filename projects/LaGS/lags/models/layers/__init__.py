@@ -1,9 +1,7 @@
-from .coarse_stream_layer import LaGSCoarseStreamLayer
 from .cotr_voxel_layer import LaGSCOTRVoxelLayer
-from .fine_stream_layer import LaGSFineStreamLayer
-from .hierarchical_gaussian_layer import LAYER_OPS, LaGSHierarchicalGaussianLayer
+from .hierarchical_gaussian_layer import FINE_ONLY_OPS, LAYER_OPS, LaGSHierarchicalGaussianLayer
 from .hierarchical_gaussian_transformer import LaGSHierarchicalGaussianTransformer
-from .multi_stream_serialized_attention import LaGSMultiStreamSMSA
+from .multi_stream_serialized_attention import SMSALayer
 from .multiview_deformable_cross_attention import LaGSMultiViewDeformableCrossAttention, project_keypoints
 from .positional_encodings import (
     CameraRayEncoding,
@@ -24,29 +22,22 @@ from .positional_encodings import (
 from .post_norm_attention import LaGSPostNormAttention
 from .post_norm_ffn import LaGSPostNormFFN
 from .query_mlp import LaGSQueryMLP
-from .serialization_order import serialization_order
-from .serialized_window_attention import LaGSSerializedWindowAttention
 from .sliding_window_self_attention import LaGSSlidingWindowSelfAttention
-from .smsa_layer import SMSALayer
 from .spatial_cross_attention import LaGSSpatialCrossAttention, flatten_levels, project_to_cameras
 
 __all__ = [
     'LaGSCOTRVoxelLayer',
-    'LaGSCoarseStreamLayer',
-    'LaGSFineStreamLayer',
     'LaGSFourierPositionalEncoding',
-    'LaGSSerializedWindowAttention',
     'LaGSSpatialCrossAttention',
     'SMSALayer',
     'flatten_levels',
     'fourier_features',
     'project_to_cameras',
-    'serialization_order',
+    'FINE_ONLY_OPS',
     'LAYER_OPS',
     'LaGSHierarchicalGaussianLayer',
     'LaGSHierarchicalGaussianTransformer',
     'LaGSKeypointSineEncoding',
-    'LaGSMultiStreamSMSA',
     'LaGSMultiViewDeformableCrossAttention',
     'project_keypoints',
     'LaGSMultiViewSineEncoding',

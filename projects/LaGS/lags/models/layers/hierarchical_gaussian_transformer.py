@@ -1,4 +1,4 @@
-"""The released LaGS encoder transformer over a coarse and a fine Gaussian stream."""
+"""The released LaGS encoder transformer over a coarse and a fine Gaussian stream (or the fine one alone)."""
 
 from __future__ import annotations
 
@@ -27,6 +27,11 @@ class LaGSHierarchicalGaussianTransformer(BaseModule):
     """Refines the queries of a coarse and a fine Gaussian stream with ``num_layers``
     :class:`LaGSHierarchicalGaussianLayer` s against multi-camera image features.
 
+    ``stream_names=('fine',)`` is the fine stream alone (the one-stream ablations): the same layers
+    without their coarse ops and cross-stream attention, and without the image-token position
+    embeddings (only the coarse stream attends to image tokens); the fine modules keep the
+    two-stream transformer's names.
+
     Computed once before the layers (the coordinates do not move inside the transformer):
     ``img_projs[l]`` (1x1 conv to C) of every image level; each stream's query position embedding
     (:class:`LaGSKeypointSineEncoding` of its [0, 1] coordinates, one per stream); the image-token
@@ -43,11 +48,12 @@ class LaGSHierarchicalGaussianTransformer(BaseModule):
             (released: V99 ``(256,)``, R50 ``(256,) * 4``).
         cross_attn_level (int): the level the coarse stream attends to (released: V99 0, R50 2).
         point_range (Sequence[float]): the metric box of the [0, 1] query coordinates.
-        stream_names (Sequence[str]): (coarse, fine) names.
+        stream_names (Sequence[str]): ``(coarse, fine)`` names, or ``(fine,)`` for the fine stream alone
+            (its ``cross_attn_level``, ``ray_pos`` and ``image_pos`` are then unused).
         ffn_hidden (int): FFN width.
         fine_window (int): band of the fine self-attention.
         num_points (int): deformable sampling points.
-        smsa (dict | None): :class:`LaGSMultiStreamSMSA` overrides (default ``coord_range`` =
+        smsa (dict | None): :class:`SMSALayer` overrides (default ``coord_range`` =
             ``point_range``, as released).
         query_pos (dict | None): :class:`LaGSKeypointSineEncoding` overrides.
         ray_pos (dict | None): :class:`LaGSPerspectiveRayEncoding` overrides.
@@ -89,6 +95,12 @@ class LaGSHierarchicalGaussianTransformer(BaseModule):
         self.cross_attn_level = cross_attn_level
         self.point_range = tuple(float(v) for v in point_range)
         self.stream_names = tuple(str(s) for s in stream_names)
+        if len(self.stream_names) not in (1, 2):
+            raise ValueError(
+                'LaGSHierarchicalGaussianTransformer: needs (coarse, fine) or (fine,) stream names, '
+                f'got {self.stream_names}'
+            )
+        self.two_streams = len(self.stream_names) == 2
         # The released model keeps the box in a float32 buffer, so its metric keypoints use the
         # float32-rounded bounds (5.4 -> 5.400000095...) also in float64; so do ours.
         self.register_buffer(
@@ -101,11 +113,14 @@ class LaGSHierarchicalGaussianTransformer(BaseModule):
                 for s in self.stream_names
             }
         )
-        self.ray_pos_embed = LaGSPerspectiveRayEncoding(
-            **{'embed_dims': embed_dims, 'position_range': self.point_range, **(ray_pos or {})}
-        )
-        self.image_pos_embed = LaGSMultiViewSineEncoding(embed_dims=embed_dims, **(image_pos or {}))
-        smsa = {'coord_range': self.point_range, **(smsa or {})}
+        # The image-token position embeddings serve the coarse stream's attention to all tokens.
+        self.ray_pos_embed = self.image_pos_embed = None
+        if self.two_streams:
+            self.ray_pos_embed = LaGSPerspectiveRayEncoding(
+                **{'embed_dims': embed_dims, 'position_range': self.point_range, **(ray_pos or {})}
+            )
+            self.image_pos_embed = LaGSMultiViewSineEncoding(embed_dims=embed_dims, **(image_pos or {}))
+        smsa = {'coord_range': self.point_range, **(smsa or {})} if self.two_streams else None
         self.layers = nn.ModuleList(
             LaGSHierarchicalGaussianLayer(
                 embed_dims=embed_dims,
@@ -133,10 +148,10 @@ class LaGSHierarchicalGaussianTransformer(BaseModule):
         """The inputs every layer shares (see :meth:`forward` for the arguments).
 
         Returns:
-            dict: ``img_feats`` (projected levels, each (B, N, C, h, w)), ``img_pos_ray`` and
-            ``img_pos_sine`` (B, N, C, h, w) of the cross-attention level, ``img_tokens`` /
-            ``img_tokens_pos`` (B, N h w, C) and ``img_tokens_mask`` (B, N h w) bool (True =
-            padding), and per stream ``query_pos`` (B, P, C), ``coords`` (B, P, 3), ``ref_points``
+            dict: ``img_feats`` (projected levels, each (B, N, C, h, w)); with two streams
+            ``img_pos_ray`` and ``img_pos_sine`` (B, N, C, h, w) of the cross-attention level,
+            ``img_tokens`` / ``img_tokens_pos`` (B, N h w, C) and ``img_tokens_mask`` (B, N h w) bool
+            (True = padding); and per stream ``query_pos`` (B, P, C), ``coords`` (B, P, 3), ``ref_points``
             (B, N, P, 2), ``ref_valid`` (B, N, P).
         """
         if len(img_feats) != len(self.img_projs):
@@ -156,23 +171,20 @@ class LaGSHierarchicalGaussianTransformer(BaseModule):
                 )
             out = proj(feat.flatten(0, 1))
             projected.append(out.view(*feat.shape[:2], *out.shape[1:]))
-        tokens = projected[self.cross_attn_level]
-        bsz, cams, _, h, w = tokens.shape
-        mask = image_padding_mask((h, w), img_hw, img_padding, tokens.device).expand(bsz, cams, h, w)
-        pos_sine = self.image_pos_embed(mask, tokens.dtype)
-        pos_ray = self.ray_pos_embed(img2ego.to(tokens.dtype), (h, w), img_hw)
-        ctx = dict(
-            img_feats=projected,
-            img_pos_sine=pos_sine,
-            img_pos_ray=pos_ray,
-            img_tokens=tokens.permute(0, 1, 3, 4, 2).reshape(bsz, cams * h * w, -1),
-            img_tokens_pos=(pos_ray + pos_sine).permute(0, 1, 3, 4, 2).reshape(bsz, cams * h * w, -1),
-            img_tokens_mask=mask.reshape(bsz, cams * h * w),
-            query_pos={},
-            coords={},
-            ref_points={},
-            ref_valid={},
-        )
+        ctx = dict(img_feats=projected, query_pos={}, coords={}, ref_points={}, ref_valid={})
+        if self.two_streams:
+            tokens = projected[self.cross_attn_level]
+            bsz, cams, _, h, w = tokens.shape
+            mask = image_padding_mask((h, w), img_hw, img_padding, tokens.device).expand(bsz, cams, h, w)
+            pos_sine = self.image_pos_embed(mask, tokens.dtype)
+            pos_ray = self.ray_pos_embed(img2ego.to(tokens.dtype), (h, w), img_hw)
+            ctx.update(
+                img_pos_sine=pos_sine,
+                img_pos_ray=pos_ray,
+                img_tokens=tokens.permute(0, 1, 3, 4, 2).reshape(bsz, cams * h * w, -1),
+                img_tokens_pos=(pos_ray + pos_sine).permute(0, 1, 3, 4, 2).reshape(bsz, cams * h * w, -1),
+                img_tokens_mask=mask.reshape(bsz, cams * h * w),
+            )
         for name in self.stream_names:
             c = coords01[name]
             ctx['coords'][name] = c
@@ -199,7 +211,7 @@ class LaGSHierarchicalGaussianTransformer(BaseModule):
             coords01: stream name -> (B, P_s, 3) centres (x, y, z) normalised to [0, 1] of
                 ``point_range``.
             ego2img: (B, N, 4, 4) ego metres -> pixels ``(u d, v d, d, 1)``.
-            img2ego: (B, N, 4, 4) its inverse.
+            img2ego: (B, N, 4, 4) its inverse (used by the coarse stream's image-token embedding).
             img_hw: (H, W) image pixels (after augmentation and padding).
             img_padding: (left, right, top, bottom) padding pixels of the images.
 
@@ -207,11 +219,16 @@ class LaGSHierarchicalGaussianTransformer(BaseModule):
             dict[str, Tensor]: stream name -> (B, num_layers, P_s, C), every layer's output.
         """
         ctx = self.prepare(img_feats, coords01, ego2img, img2ego, img_hw, img_padding)
-        coarse_name, fine_name = self.stream_names
-        coarse, fine = queries[coarse_name], queries[fine_name]
-        outs: dict[str, list[Tensor]] = {coarse_name: [], fine_name: []}
+        missing = set(self.stream_names) - set(queries)
+        if missing:
+            raise ValueError(f'LaGSHierarchicalGaussianTransformer: queries lacks streams {sorted(missing)}')
+        fine_name = self.stream_names[-1]
+        coarse_name = self.stream_names[0] if self.two_streams else None
+        coarse, fine = (queries[coarse_name] if self.two_streams else None), queries[fine_name]
+        outs: dict[str, list[Tensor]] = {name: [] for name in self.stream_names}
         for layer in self.layers:
             coarse, fine = layer(coarse, fine, ctx)
-            outs[coarse_name].append(coarse)
             outs[fine_name].append(fine)
+            if self.two_streams:
+                outs[coarse_name].append(coarse)
         return {name: torch.stack(v, 1) for name, v in outs.items()}

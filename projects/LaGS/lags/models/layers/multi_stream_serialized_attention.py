@@ -1,5 +1,5 @@
-"""Serialized multi-level self-attention over several Gaussian streams at once, with per-stream
-projections (the released encoder's cross-stream SMSA op)."""
+"""Serialized multi-level self-attention (SMSA) over several Gaussian streams at once, with per-stream
+projections: the released encoder's cross-stream op, registered under the design's name ``SMSALayer``."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from ...ops.window_attention import sliding_window_attention
 
 
 @MODELS.register_module()
-class LaGSMultiStreamSMSA(BaseModule):
+class SMSALayer(BaseModule):
     """All streams' tokens, concatenated in stream order, sorted along a space-filling curve,
     window-attended, restored and split.
 
@@ -58,12 +58,10 @@ class LaGSMultiStreamSMSA(BaseModule):
     ) -> None:
         super().__init__(init_cfg=init_cfg)
         if embed_dims % num_heads:
-            raise ValueError(f'LaGSMultiStreamSMSA: embed_dims {embed_dims} % num_heads {num_heads} != 0')
+            raise ValueError(f'SMSALayer: embed_dims {embed_dims} % num_heads {num_heads} != 0')
         self.stream_names = tuple(str(s) for s in stream_names)
         if len(set(self.stream_names)) != len(self.stream_names) or not self.stream_names:
-            raise ValueError(
-                f'LaGSMultiStreamSMSA: stream_names must be unique and non-empty, got {stream_names}'
-            )
+            raise ValueError(f'SMSALayer: stream_names must be unique and non-empty, got {stream_names}')
         self.num_heads = num_heads
         self.window = window
         self.coord_range = tuple(float(v) for v in coord_range)
@@ -107,7 +105,7 @@ class LaGSMultiStreamSMSA(BaseModule):
         (B, L_s, C) or None, (B, L_s, 3) -> the updated queries, (B, L_s, C) each."""
         if not len(queries) == len(query_pos) == len(coords) == len(self.stream_names):
             raise ValueError(
-                f'LaGSMultiStreamSMSA: expected {len(self.stream_names)} streams {self.stream_names}, got '
+                f'SMSALayer: expected {len(self.stream_names)} streams {self.stream_names}, got '
                 f'{len(queries)} queries, {len(query_pos)} pos, {len(coords)} coords'
             )
         embedded, qs, ks, vs = [], [], [], []

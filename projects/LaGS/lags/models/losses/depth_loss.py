@@ -8,25 +8,6 @@ from torch import Tensor, nn
 from ..view_transformers.depth_bins import check_depth_bins, depth_bin_edges, depth_to_bin
 
 
-def pad_depth_like_images(gt_depth: Tensor, imgs: Tensor) -> Tensor:
-    """Zero-pads (B, N, H, W) depth maps at the bottom / right to the images' (padded) size.
-
-    The data preprocessor pads the images to ``pad_size_divisor``; the depth targets must cover the
-    same pixels. 0 means "no LiDAR return", so the padding adds no supervision.
-
-    Args:
-        gt_depth: (B, N, H, W) metres (0 = none).
-        imgs: (B, N, 3, H', W') the padded images, H' >= H and W' >= W.
-
-    Returns:
-        (B, N, H', W') depth maps.
-    """
-    pad_h, pad_w = imgs.shape[-2] - gt_depth.shape[-2], imgs.shape[-1] - gt_depth.shape[-1]
-    if pad_h < 0 or pad_w < 0:
-        raise ValueError(f'gt_depth {tuple(gt_depth.shape)} is larger than the images {tuple(imgs.shape)}')
-    return torch.nn.functional.pad(gt_depth, (0, pad_w, 0, pad_h)) if pad_h or pad_w else gt_depth
-
-
 @MODELS.register_module()
 class LaGSDepthLoss(nn.Module):
     """Binary cross-entropy between the predicted depth distribution and one-hot LiDAR bins.

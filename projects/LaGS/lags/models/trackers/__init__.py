@@ -1,16 +1,8 @@
-"""Stateful trackers: the runtime tracker of tracking by attention and the association baselines
-(the neural heads they read are in :mod:`..tracking_heads`, the track state in :mod:`lags.structures`)."""
+"""Stateful trackers: the runtime tracker of tracking by attention (``LaGSTracking``) and the
+association baselines (``LaGSAssociationTracker``; the classes in :mod:`.associators`). The neural
+heads they read are in :mod:`..tracking_heads`, the track state in :mod:`lags.structures`."""
 
-from .associators import (
-    ASSOCIATORS,
-    AssocFrame,
-    LaGSAB3DMOTAssociator,
-    LaGSAssociator,
-    LaGSCTVISAssociator,
-    LaGSLCAAssociator,
-    LaGSMinVISAssociator,
-    LaGSPerFrameAssociator,
-)
+from .associators import ASSOCIATORS, AssocFrame, LaGSAssociator
 from .runtime_tracker import (
     LaGSRuntimeTracker,
     LaGSTrackBoxes,
@@ -22,12 +14,7 @@ from .runtime_tracker import (
 __all__ = [
     'ASSOCIATORS',
     'AssocFrame',
-    'LaGSAB3DMOTAssociator',
     'LaGSAssociator',
-    'LaGSCTVISAssociator',
-    'LaGSLCAAssociator',
-    'LaGSMinVISAssociator',
-    'LaGSPerFrameAssociator',
     'LaGSRuntimeTracker',
     'LaGSTrackBoxes',
     'LaGSTrackFrame',

@@ -189,8 +189,9 @@ class LaGSRuntimeTracker(TrackerStateMixin):
             (release: [-61.2, -61.2, -10, 61.2, 61.2, 10]).
         use_future_motion: move a track's reference point by its first predicted motion step before
             the head (release: True).
-        per_frame: the Per-Frame baseline: nothing is propagated and every frame's detections get
-            fresh ids (never reused within a sequence).
+
+    The Per-Frame baseline is not a mode of this tracker: it is ``LaGSAssociationTracker`` with
+    ``LaGSPerFrameAssociator`` (the single-frame merge, fresh ids every frame).
     """
 
     def __init__(
@@ -206,7 +207,6 @@ class LaGSRuntimeTracker(TrackerStateMixin):
         max_reported_boxes: int = 150,
         post_center_range: Sequence[float] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0),
         use_future_motion: bool = True,
-        per_frame: bool = False,
     ) -> None:
         for name, thr in (
             ('birth_score_thr', birth_score_thr),
@@ -243,7 +243,6 @@ class LaGSRuntimeTracker(TrackerStateMixin):
         self.max_reported_boxes = int(max_reported_boxes)
         self.post_center_range = post_center_range
         self.use_future_motion = bool(use_future_motion)
-        self.per_frame = bool(per_frame)
         self.grid = GridSpec.coerce(grid)
         self.reset()
 
@@ -298,7 +297,7 @@ class LaGSRuntimeTracker(TrackerStateMixin):
         prev_pose, prev_time = self.frame_pose, self.frame_timestamp
         self.frame_pose, self.frame_timestamp = frame2global, timestamp
         self.awaiting_update = True
-        if self.per_frame or self.tracks is None or len(self.tracks) == 0:
+        if self.tracks is None or len(self.tracks) == 0:
             self.tracks = None
             return None
         self.tracks = self.move(self.tracks, prev_pose, frame2global, timestamp - prev_time)
@@ -471,7 +470,7 @@ class LaGSRuntimeTracker(TrackerStateMixin):
 
         boxes = self.decode_boxes(state, output_mask)
         keep = kept.nonzero().squeeze(1)
-        self.tracks = None if self.per_frame or len(keep) == 0 else state[keep]
+        self.tracks = None if len(keep) == 0 else state[keep]
         self.awaiting_update = False
         out_rows = output_mask.nonzero().squeeze(1)
         return LaGSTrackerOutput(

@@ -6,6 +6,7 @@ from .sample_meta import (
     grid_pose,
     meta,
     sequence_start,
+    stack_field,
     stack_meta,
     timestamp,
 )
@@ -18,6 +19,7 @@ __all__ = [
     'inject_shared',
     'meta',
     'sequence_start',
+    'stack_field',
     'stack_meta',
     'timestamp',
 ]

@@ -41,6 +41,21 @@ def stack_meta(samples: Sequence[Det3DDataSample], key: str, device: torch.devic
     return torch.stack(values).to(device)
 
 
+def stack_field(
+    samples: Sequence[Det3DDataSample], key: str, device: torch.device, written_by: str
+) -> Tensor:
+    """(B, ...) tensor of one per-sample data field (e.g. ``gt_depth`` (N, H, W)), on ``device``.
+
+    Raises:
+        KeyError: a sample lacks ``key``; the message names the sample and ``written_by`` (the
+            transform that loads it).
+    """
+    for i, sample in enumerate(samples):
+        if key not in sample:
+            raise KeyError(f'data sample {i} has no {key!r}; load it with {written_by}')
+    return torch.stack([torch.as_tensor(getattr(s, key)) for s in samples]).to(device)
+
+
 def grid_pose(sample: Det3DDataSample) -> Tensor:
     """(4, 4) float64 pose of the sample's grid frame in the global frame (``grid2global``, written
     by ``LaGSGridFrame``)."""

@@ -20,7 +20,7 @@ from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
 from torch import Tensor, nn
 
-from .lss_geometry import as_matrix4, augmented_intrinsics
+from .lss_geometry import camera_matrices
 
 #: Length of the camera vector: 5 intrinsic values + the 3x4 extrinsic.
 NUM_CAMERA_PARAMS = 17
@@ -46,13 +46,7 @@ def depth_camera_params(cam2img: Tensor, cam2frame: Tensor, img_aug_matrix: Tens
     Raises:
         ValueError: a matrix of the wrong shape, or not a depth-scaled pixel affine (names it).
     """
-    cam2frame = torch.as_tensor(cam2frame)
-    if cam2frame.dim() != 4:
-        raise ValueError(f'cam2frame must have shape (B, N, 4, 4), got {tuple(cam2frame.shape)}')
-    batch_shape = tuple(cam2frame.shape[:2])
-    device = cam2frame.device
-    extrinsic = as_matrix4('cam2frame', cam2frame, batch_shape)
-    intrinsic = augmented_intrinsics(torch.as_tensor(cam2img).to(device), img_aug_matrix, batch_shape)
+    extrinsic, intrinsic = camera_matrices(cam2img, cam2frame, img_aug_matrix)
     rows, cols = zip(*_INTRINSIC_ENTRIES)
     intrinsic_values = intrinsic[..., list(rows), list(cols)]
     return torch.cat([intrinsic_values, extrinsic[..., :3, :4].flatten(-2)], dim=-1)

@@ -75,6 +75,26 @@ def augmented_intrinsics(
     return aug @ intrinsics
 
 
+def camera_matrices(
+    cam2img: Tensor, cam2frame: Tensor, img_aug_matrix: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """The checked float64 ``(B, N, 4, 4)`` extrinsic ``cam2frame`` and augmented intrinsic
+    ``img_aug @ cam2img`` (arguments as :func:`image_to_frame`), on the device of ``cam2frame``.
+
+    Raises:
+        ValueError: a matrix of the wrong shape, or an ``img_aug_matrix`` that changes depth.
+    """
+    cam2frame = torch.as_tensor(cam2frame)
+    if cam2frame.dim() != 4:
+        raise ValueError(f'cam2frame must have shape (B, N, 4, 4), got {tuple(cam2frame.shape)}')
+    batch_shape = tuple(cam2frame.shape[:2])
+    extrinsic = as_matrix4('cam2frame', cam2frame, batch_shape)
+    intrinsic = augmented_intrinsics(
+        torch.as_tensor(cam2img).to(cam2frame.device), img_aug_matrix, batch_shape
+    )
+    return extrinsic, intrinsic
+
+
 def image_to_frame(
     cam2img: Tensor,
     cam2frame: Tensor,
@@ -97,13 +117,8 @@ def image_to_frame(
     Raises:
         ValueError: a matrix of the wrong shape, or an ``img_aug_matrix`` that changes depth.
     """
-    cam2frame = torch.as_tensor(cam2frame)
-    if cam2frame.dim() != 4:
-        raise ValueError(f'cam2frame must have shape (B, N, 4, 4), got {tuple(cam2frame.shape)}')
-    batch_shape = tuple(cam2frame.shape[:2])
-    device = cam2frame.device
-    cam2frame = as_matrix4('cam2frame', cam2frame, batch_shape)
-    intrinsics = augmented_intrinsics(torch.as_tensor(cam2img).to(device), img_aug_matrix, batch_shape)
+    cam2frame, intrinsics = camera_matrices(cam2img, cam2frame, img_aug_matrix)
+    batch_shape, device = tuple(cam2frame.shape[:2]), cam2frame.device
     out = cam2frame @ torch.linalg.inv(intrinsics)
     if frame_aug_matrix is not None:
         frame_aug = as_matrix4(

@@ -1,15 +1,17 @@
 """Explicit image-to-voxel lifting (Lift-Splat-Shoot), paper Sec. III-A, stage 3 of the design."""
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
 from mmdet3d.registry import MODELS
+from mmdet3d.structures import Det3DDataSample
 from mmengine.model import BaseModule
 from torch import Tensor
 
 from ...structures import GridSpec
 from ..utils import inject_shared
+from ..utils.sample_meta import stack_field
 from .camera_aware_depth_net import depth_camera_params
 from .depth_bins import DEPTH_BIN_ANCHORS, check_depth_bins, lifting_depths
 from .lss_geometry import as_matrix4, image_to_frame, lss_frustum_points
@@ -39,11 +41,34 @@ def float32_grid_shape(grid: GridSpec) -> tuple[int, int, int]:
     return tuple(int(v) for v in size.astype(np.int64))
 
 
+def pad_depth_to(gt_depth: Tensor, size: tuple[int, int]) -> Tensor:
+    """Zero-pads (B, N, H, W) depth maps at the bottom / right to ``size`` = (H', W') pixels.
+
+    The data preprocessor pads the images to ``pad_size_divisor``, so the feature grid covers more
+    pixels than the loaded depth maps; the targets must cover the same pixels. 0 means "no LiDAR
+    return", so the padding adds no supervision.
+
+    Args:
+        gt_depth: (B, N, H, W) metres (0 = none).
+        size: (H', W') pixels, H' >= H and W' >= W (the feature grid times its stride).
+
+    Returns:
+        (B, N, H', W') depth maps.
+    """
+    pad_h, pad_w = size[0] - gt_depth.shape[-2], size[1] - gt_depth.shape[-1]
+    if pad_h < 0 or pad_w < 0:
+        raise ValueError(
+            f'gt_depth {tuple(gt_depth.shape)} is larger than the {tuple(size)} pixels its depth '
+            'prediction covers (the images and the depth maps must come from the same augmentation)'
+        )
+    return torch.nn.functional.pad(gt_depth, (0, pad_w, 0, pad_h)) if pad_h or pad_w else gt_depth
+
+
 @MODELS.register_module()
 class LSSViewTransformer(BaseModule):
     """Depth head + outer product ``P = F (x) D`` + voxel pooling into the (X, Y, Z) grid.
 
-    Each camera's features go through the depth head (``LaGSDepthHead``), giving a distribution
+    Each camera's features go through the depth head (``CameraAwareDepthNet``), giving a distribution
     over ``num_bins`` depth bins and ``C`` context channels per feature cell. Every
     (cell, bin) pair is a pseudo point along the cell's pixel ray carrying ``depth_prob * context``;
     the points are summed into the voxels they fall in (a plain sum; ``collapse_z=False``: the full
@@ -89,7 +114,8 @@ class LSSViewTransformer(BaseModule):
         grid: the voxel grid (``GridSpec`` or its config dict): range, voxel size and
             ``(X, Y, Z)`` shape of the output volume.
         in_channels: channels of the image feature map fed to the depth head (256).
-        depth_head: config of the depth head (default ``LaGSDepthHead`` 256 hidden / 256 context).
+        depth_head: overrides of the depth head (default type ``CameraAwareDepthNet``, the released
+            head; its defaults: 256 hidden / 256 context channels).
         loss_depth: config of the depth loss (default ``LaGSDepthLoss``, weight 1.0).
         depth_min / depth_max / num_bins / bin_mode: the depth bins (1 m, 45 m, 92, 'uniform').
         downsample: stride of the feature map in augmented-image pixels (16).
@@ -167,9 +193,8 @@ class LSSViewTransformer(BaseModule):
         # moves it to the device itself.
         self.bin_depths = lifting_depths(depth_min, depth_max, num_bins, bin_mode, bin_anchor)
 
-        head_cfg = dict(mid_channels=256, context_channels=256) if depth_head is None else depth_head
         self.depth_head = MODELS.build(
-            inject_shared(head_cfg, 'LaGSDepthHead', in_channels=in_channels, num_bins=num_bins)
+            inject_shared(depth_head, 'CameraAwareDepthNet', in_channels=in_channels, num_bins=num_bins)
         )
         self.out_channels = self.depth_head.context_channels
         self.loss_depth = None
@@ -341,8 +366,12 @@ class LSSViewTransformer(BaseModule):
             )
         return self.lift(depth, context, plan), depth
 
-    def loss(self, depth: Tensor, gt_depth: Tensor) -> dict[str, Tensor]:
-        """``{'loss_depth': ...}`` from ``depth (B, N, D, h, w)`` and ``gt_depth (B, N, H, W)``."""
+    def loss(self, depth: Tensor, batch_data_samples: Sequence[Det3DDataSample]) -> dict[str, Tensor]:
+        """``{'loss_depth': ...}`` of ``depth (B, N, D, h, w)`` against each sample's ``gt_depth``
+        (N, H, W) metres (``LaGSPointsToDepth``), zero-padded to the (h, w) * ``downsample`` pixels the
+        prediction covers (the images' padding)."""
         if self.loss_depth is None:
             raise RuntimeError('LSSViewTransformer was built with with_loss=False')
-        return {'loss_depth': self.loss_depth(depth, gt_depth)}
+        gt_depth = stack_field(batch_data_samples, 'gt_depth', depth.device, 'LaGSPointsToDepth')
+        size = (depth.shape[-2] * self.downsample, depth.shape[-1] * self.downsample)
+        return {'loss_depth': self.loss_depth(depth, pad_depth_to(gt_depth, size))}

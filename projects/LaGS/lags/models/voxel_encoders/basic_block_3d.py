@@ -1,5 +1,7 @@
 """3D residual basic block (two 3x3x3 convolutions), the unit of the voxel backbone."""
 
+from functools import partial
+
 from mmcv.cnn import ConvModule
 from mmdet3d.registry import MODELS
 from mmengine.model import BaseModule
@@ -41,37 +43,23 @@ class LaGSBasicBlock3D(BaseModule):
         super().__init__(init_cfg=init_cfg)
         if shortcut_kernel < 1 or shortcut_kernel % 2 == 0:
             raise ValueError(f'LaGSBasicBlock3D: shortcut_kernel must be odd and >= 1, got {shortcut_kernel}')
-        norm_cfg = dict(type='BN3d') if norm_cfg is None else norm_cfg
-        conv_cfg = dict(type='Conv3d')
+        # Every convolution of the block is a Conv3d + norm ConvModule.
+        conv3d = partial(
+            ConvModule,
+            conv_cfg=dict(type='Conv3d'),
+            norm_cfg=dict(type='BN3d') if norm_cfg is None else norm_cfg,
+        )
         self.with_cp = with_cp
-        self.conv1 = ConvModule(
-            in_channels,
-            out_channels,
-            3,
-            stride=stride,
-            padding=1,
-            conv_cfg=conv_cfg,
-            norm_cfg=norm_cfg,
-        )
-        self.conv2 = ConvModule(
-            out_channels,
-            out_channels,
-            3,
-            padding=1,
-            conv_cfg=conv_cfg,
-            norm_cfg=norm_cfg,
-            act_cfg=None,
-        )
+        self.conv1 = conv3d(in_channels, out_channels, 3, stride=stride, padding=1)
+        self.conv2 = conv3d(out_channels, out_channels, 3, padding=1, act_cfg=None)
         self.shortcut = None
         if always_shortcut or stride != 1 or in_channels != out_channels:
-            self.shortcut = ConvModule(
+            self.shortcut = conv3d(
                 in_channels,
                 out_channels,
                 shortcut_kernel,
                 stride=stride,
                 padding=shortcut_kernel // 2,
-                conv_cfg=conv_cfg,
-                norm_cfg=norm_cfg,
                 act_cfg=None,
             )
         self.relu = nn.ReLU(inplace=True)

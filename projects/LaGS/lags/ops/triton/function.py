@@ -8,6 +8,7 @@ import torch
 import triton
 from torch import Tensor
 
+from ..splat_io import SplatInputs, voxel_volumes
 from . import kernels
 from .plan import BRICK_SHAPE, BrickPlan, build_brick_plan
 
@@ -75,12 +76,7 @@ class TritonSplatFunction(torch.autograd.Function):
         ctx.save_for_backward(
             params, boxes, features, grid, precision, occ, log_free, zero_factors, denom, feat
         )
-        nx, ny, nz = plan.grid_shape
-        occ_out = occ.view(plan.batch_size, nx, ny, nz)
-        feat_out = feat.view(plan.batch_size, nx, ny, nz, channels).permute(0, 4, 1, 2, 3)
-        density, weight_sum = density.view_as(occ_out), denom.clone().view_as(occ_out)
-        ctx.mark_non_differentiable(density, weight_sum)
-        return occ_out, feat_out, density, weight_sum
+        return voxel_volumes(ctx, plan.batch_size, plan.grid_shape, occ, feat, density, denom)
 
     @staticmethod
     def backward(ctx, grad_occ, grad_feat, _grad_density, _grad_weight_sum):
@@ -128,43 +124,32 @@ def _check_kernel_mode(device: torch.device) -> None:
 
 
 def splat_triton(
-    means: Tensor,
-    precision: Tensor,
-    weight_scale: Tensor,
-    features: Tensor,
-    lo: Tensor,
-    size: Tensor,
-    grid_min: Tensor,
-    voxel_size: Tensor,
-    grid_shape: tuple[int, int, int],
-    cutoff: float | None,
-    brick: tuple[int, int, int] = BRICK_SHAPE,
-    weight_eps: float = 1e-8,
+    inputs: SplatInputs, brick: tuple[int, int, int] = BRICK_SHAPE, weight_eps: float = 1e-8
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``splat_with_footprints`` on the Triton engine (same arguments and returns).
+    """``splat_with_footprints`` on the Triton engine (same inputs and returns).
 
     Args:
-        means: (B, G, 3) metres, float32 or float64 (the compute dtype). precision: (B, G, 3, 3)
-            m^-2. weight_scale: (B, G) m^-3. features: (B, G, C), the compute dtype or bf16 / fp16
-            (read as is, accumulated in the compute dtype). lo, size: (B, G, 3) int64 boxes.
-        grid_min, voxel_size: (3,) metres. grid_shape: (X, Y, Z). cutoff: Mahalanobis radius, or
-        None (every box voxel counts). brick: voxels per brick (powers of two), see :mod:`.plan`.
+        inputs: see :class:`SplatInputs`; ``means`` float32 or float64 (the compute dtype),
+            ``features`` the compute dtype or bf16 / fp16 (read as is, accumulated in the compute
+            dtype). A ``cutoff`` of None: every box voxel counts.
+        brick: voxels per brick (powers of two), see :mod:`.plan`.
         weight_eps: the feature average is 0 where the weight sum is <= this (the caller passes the
-        release's 1e-8 from the op's options).
+            release's 1e-8 from the op's options).
 
     Returns:
         occ (B, X, Y, Z), feat (B, C, X, Y, Z) (channels-last memory), density and weight sum
         (B, X, Y, Z) without gradients, in the compute dtype.
     """
-    bsz, num, channels = features.shape
+    bsz, num, _ = inputs.features.shape
+    means, lo, cutoff = inputs.means, inputs.lo, inputs.cutoff
     dtype = means.dtype
     _check_kernel_mode(means.device)
-    plan = build_brick_plan(lo, size, bsz, grid_shape, brick)
-    boxes = torch.cat((lo, lo + size - 1), -1).reshape(bsz * num, 6).to(torch.int32).contiguous()
+    plan = build_brick_plan(lo, inputs.size, bsz, inputs.grid_shape, brick)
+    boxes = torch.cat((lo, lo + inputs.size - 1), -1).reshape(bsz * num, 6).to(torch.int32).contiguous()
     grid = torch.cat(
         (
-            grid_min.to(dtype),
-            voxel_size.to(dtype),
+            inputs.grid_min.to(dtype),
+            inputs.voxel_size.to(dtype),
             torch.tensor(
                 [math.inf if cutoff is None else float(cutoff) ** 2, float(weight_eps)],
                 dtype=dtype,
@@ -172,12 +157,4 @@ def splat_triton(
             ),
         )
     ).contiguous()
-    return TritonSplatFunction.apply(
-        means.reshape(bsz * num, 3).contiguous(),
-        precision.reshape(bsz * num, 3, 3).contiguous(),
-        weight_scale.reshape(bsz * num).contiguous(),
-        features.reshape(bsz * num, channels).contiguous(),
-        boxes,
-        grid,
-        plan,
-    )
+    return TritonSplatFunction.apply(*inputs.flat_gaussians(), boxes, grid, plan)

@@ -3,8 +3,10 @@
 An associator gives track ids to the instances one single-frame model predicts, frame by frame, in
 scene order. Its input is one :class:`AssocFrame` per frame: the instances' voxel masks, classes,
 optional embeddings, and the grid frame's pose. It returns one positive id per instance (0: the
-instance is not reported, its voxels become "no instance"). The detector
-(``LaGS._predict_associated``) and ``tools/track_offline.py`` both feed it the same way.
+instance is not reported, its voxels become "no instance"). ``tools/track_offline.py`` feeds it
+stored panoptic volumes (:func:`instances_from_panoptic`, :func:`relabel`); the detector
+``LaGSAssociationTracker`` hands it each frame's fused prediction through :meth:`LaGSAssociator.track`,
+which does the same conversions on the model's tensors.
 
 A sequence starts when the data says so (``AssocFrame.sequence_start``), never from timestamps.
 All arithmetic is numpy on the CPU: a frame holds tens of instances.
@@ -16,9 +18,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 from scipy.optimize import linear_sum_assignment
+from torch import Tensor
 
 from ....structures import GridSpec
+from ....structures.predictions import track_predictions
 from ....structures.tracker_state import TrackerStateMixin
 
 #: Cost given to forbidden pairs (below threshold, other class) before the Hungarian solve; any
@@ -134,6 +139,46 @@ class LaGSAssociator(TrackerStateMixin):
 
     def _associate(self, frame: AssocFrame) -> np.ndarray:
         raise NotImplementedError
+
+    def track(self, fused: dict, pose: Tensor, sequence_start: bool, queries: Tensor) -> dict:
+        """Track ids for one frame's fused single-frame prediction (batch 1).
+
+        Args:
+            fused: ``LaGSPanopticFusionHead``'s result for the frame: ``pano_sem`` / ``pano_inst``
+                (X, Y, Z) (instance id = query index + 1), the kept instances' ``inst_query_idx``,
+                ``inst_scores``, ``inst_labels`` (dataset classes), ``inst_boxes`` (K, 9).
+            pose: (4, 4) ``grid2global`` of the frame; sequence_start: the data's flag.
+            queries: (Q, C) each instance query's embedding (MinVIS / CTVIS compare them).
+
+        Returns:
+            ``fused`` with ``pano_inst`` relabelled to track ids (0: not reported) and ``tracks``
+            (``track_predictions``: the fused instances given an id, in the fusion's order).
+        """
+        emb = queries.detach().float().cpu().numpy()
+        pano_inst = fused['pano_inst'].cpu().numpy()
+        present = np.unique(pano_inst[pano_inst > 0])
+        frame, values = instances_from_panoptic(
+            fused['pano_sem'].cpu().numpy(),
+            pano_inst,
+            torch.as_tensor(pose).numpy(),
+            sequence_start,
+            embeddings={int(v): emb[int(v) - 1] for v in present},
+        )
+        ids = self.associate(frame)
+        out = dict(
+            fused,
+            pano_inst=torch.as_tensor(relabel(pano_inst, values, ids), device=fused['pano_inst'].device),
+        )
+        # A fused instance (id = query + 1 before the relabelling) is a track where it got an id > 0.
+        track_of = dict(zip(values.tolist(), ids.tolist()))
+        query = fused['inst_query_idx']
+        track_ids = torch.as_tensor([track_of.get(q + 1, 0) for q in query.tolist()], dtype=torch.long)
+        keep = (track_ids > 0).nonzero().squeeze(1)
+        rows = keep.to(query.device)
+        out['tracks'] = track_predictions(
+            track_ids[keep], fused['inst_scores'][rows], fused['inst_labels'][rows], fused['inst_boxes'][rows]
+        )
+        return out
 
 
 def instances_from_panoptic(

@@ -1,7 +1,6 @@
-"""Per-Frame baseline as an associator: every instance starts a fresh track in every frame.
-
-The online Per-Frame baseline of the detector is ``LaGSRuntimeTracker(per_frame=True)``; this one is
-the same rule for ``tools/track_offline.py`` and for single-frame models without track queries.
+"""Per-Frame baseline (the paper's lower bound of Table I): every instance starts a fresh track in
+every frame. The one Per-Frame of the package: ``LaGSAssociationTracker`` with this associator (on
+stage-1 or stage-2 weights, decoded without track queries) and ``tools/track_offline.py perframe``.
 """
 
 from __future__ import annotations
