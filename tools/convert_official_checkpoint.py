@@ -1,7 +1,13 @@
-"""Convert a released LaGS checkpoint (Lightning ``.ckpt``) into an mmengine checkpoint of this plugin.
+"""Convert a released LaGS or SGE checkpoint (Lightning ``.ckpt``) into an mmengine checkpoint of this plugin.
 
     python tools/convert_official_checkpoint.py lags_2s-v99-nusc-f3.ckpt work_dirs/lags_v99_nus_f3.pth \\
         --config configs/lags/lags-2s_v99_8xb1-12e_occ3d-nus-panoptic-stage2.py
+    python tools/convert_official_checkpoint.py sge-v99-nusc-f3p5.ckpt work_dirs/sge_v99_nus_f3p5.pth \\
+        --config configs/sge/sge_v99_8xb1-12e_occ3d-nus-panoptic-f3p5.py
+
+SGE (the authors' streaming successor, same repository) is detected by its
+``ego_motion_compensation.update_gate`` (or its fine-only Gaussian decoders), or named by
+``--variant sge``; a LaGS checkpoint given an SGE config, or the reverse, is refused.
 
 The EMA weights (``state_dict``, what the authors evaluate) are converted; ``--raw`` takes the
 non-averaged ``current_model_state`` instead. Every official key is mapped (packed q/k/v split, 3-D
@@ -35,8 +41,13 @@ from mmengine.config import DictAction
 #: ``lags.release.checkpoint.ReleasedVariant``): what a conversion without --config checks.
 PAPER_CONFIG_DIR = osp.join(osp.dirname(osp.dirname(osp.abspath(__file__))), 'configs', 'lags')
 PAPER_CONFIG_NAME = 'lags-2s_{backbone}_8xb1-12e_occ3d-{data}-panoptic-stage{stage}.py'
+#: SGE's configs (configs/sge), one per released SGE variant (stage f1p7 / f3p5).
+SGE_CONFIG_DIR = osp.join(osp.dirname(PAPER_CONFIG_DIR), 'sge')
+SGE_CONFIG_NAME = 'sge_{backbone}_8xb1-12e_occ3d-{data}-panoptic-{stage}.py'
 DATASET_IN_CONFIG_NAME = {'nuscenes': 'nus', 'waymo': 'waymo'}
 STAGE_IN_CONFIG_NAME = {'f1': 1, 'f3': 2}
+#: The released methods as the output's licence note names them.
+METHOD_NAMES = {'lags': 'LaGS', 'sge': 'SGE'}
 #: How many non-finite tensors a refusal names.
 MAX_LISTED_TENSORS = 10
 
@@ -48,6 +59,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument('--config', help="check that the result loads strictly into this config's model")
     parser.add_argument(
         '--raw', action='store_true', help='convert the raw weights (current_model_state), not the EMA ones'
+    )
+    parser.add_argument(
+        '--variant',
+        choices=('lags', 'sge'),
+        help='the released method (default: detected from the keys; it must agree with them)',
     )
     parser.add_argument('--cfg-options', nargs='+', action=DictAction, metavar='KEY=VALUE')
     return parser.parse_args(argv)
@@ -76,6 +92,11 @@ def build_model(config: str, cfg_options: dict | None, device: str = 'cpu'):
 
 def paper_config(variant) -> str:
     """The paper config of a released variant (it may be absent where the tool runs outside the repo)."""
+    if variant.family == 'sge':
+        name = SGE_CONFIG_NAME.format(
+            backbone=variant.backbone, data=DATASET_IN_CONFIG_NAME[variant.dataset], stage=variant.stage
+        )
+        return osp.join(SGE_CONFIG_DIR, name)
     name = PAPER_CONFIG_NAME.format(
         backbone=variant.backbone,
         data=DATASET_IN_CONFIG_NAME[variant.dataset],
@@ -134,6 +155,7 @@ def convert(args: argparse.Namespace) -> dict:
     """Reads, converts and (with --config) checks; returns the output's meta. Writes only at the end."""
     from lags.release.checkpoint import (
         check_dataset,
+        check_family,
         check_fits_model,
         convert_released_state,
         detect_variant,
@@ -144,12 +166,14 @@ def convert(args: argparse.Namespace) -> dict:
 
     state, extras = read_released_checkpoint(args.src, raw=args.raw)
     check_finite(state, args.src)
-    variant = detect_variant(state, args.src)
+    family = getattr(args, 'variant', None)
+    variant = detect_variant(state, args.src, family)
     checked = args.config
     if args.config:
         model = build_model(args.config, args.cfg_options)
         check_dataset(variant, int(model.encoder.num_classes), args.config)
-    converted = convert_released_state(state, args.src)
+        check_family(variant, model, args.config)
+    converted = convert_released_state(state, args.src, variant.family)
     if args.config:
         check_fits_model(converted, model, args.src)
         model.load_state_dict(converted, strict=True)
@@ -171,7 +195,8 @@ def convert(args: argparse.Namespace) -> dict:
         official_epoch=extras.get('epoch'),
         official_global_step=extras.get('global_step'),
         checked_config=None if checked is None else osp.abspath(checked),
-        licence='CC BY-NC-SA 4.0 (the released LaGS weights): non-commercial research use',
+        licence=f'CC BY-NC-SA 4.0 (the released {METHOD_NAMES[variant.family]} weights): '
+        'non-commercial research use',
     )
     save_converted(args.dst, converted, meta)
     return meta

@@ -178,7 +178,7 @@ def test_cli_writes_a_png_for_the_demo_keyframe(nuscenes_demo_dir, tmp_path):
 def test_panoptic_bev_colours_things_by_track_id_and_stuff_by_class():
     from lags.datasets.visualization import (
         EMPTY_COLOR,
-        bev_panoptic,
+        bev_semantics,
         instance_colors,
         render_panoptic_sequence,
     )
@@ -189,7 +189,7 @@ def test_panoptic_bev_colours_things_by_track_id_and_stuff_by_class():
     sem[0, 0, 0] = 11  # stuff on the ground
     sem[1, 2, :] = 4  # a car two voxels high, id 7
     inst[1, 2, :] = 7
-    img = bev_panoptic(sem, inst, palette, free_label=17)
+    img = bev_semantics(sem, palette, free_label=17, instances=inst)
     # BEV orientation: x up, y left -> voxel (i, j) at pixel row X-1-i, column Y-1-j
     assert tuple(img[3, 2]) == palette[11]
     assert tuple(img[2, 0]) == tuple(instance_colors([7])[0])
@@ -197,10 +197,10 @@ def test_panoptic_bev_colours_things_by_track_id_and_stuff_by_class():
     # the same id keeps its colour in another frame and position
     inst2, sem2 = np.zeros_like(inst), np.full_like(sem, 17)
     sem2[3, 0, 0], inst2[3, 0, 0] = 4, 7
-    assert tuple(bev_panoptic(sem2, inst2, palette, 17)[0, 2]) == tuple(instance_colors([7])[0])
+    assert tuple(bev_semantics(sem2, palette, 17, instances=inst2)[0, 2]) == tuple(instance_colors([7])[0])
     # another id of the same class, at the same place: another colour
     inst3 = np.where(inst == 7, 8, 0)
-    other = tuple(bev_panoptic(sem, inst3, palette, 17)[2, 0])
+    other = tuple(bev_semantics(sem, palette, 17, instances=inst3)[2, 0])
     assert other != tuple(instance_colors([7])[0]) and other not in {tuple(c) for c in palette}
     with pytest.raises(ValueError, match='same, non-zero number of frames'):
         render_panoptic_sequence([('GT', [(sem, inst)]), ('pred', [])], palette, 17)
@@ -220,7 +220,7 @@ def _panoptic_clip(ids=(3, 4), free=17, car=4, road=11):
 
 
 def test_panoptic_sequence_grid_layout_and_colours():
-    from lags.datasets.visualization import bev_panoptic, render_panoptic_sequence
+    from lags.datasets.visualization import bev_semantics, render_panoptic_sequence
 
     palette = [(10 * c, 0, 200 - 10 * c) for c in range(18)]
     gt, pred = _panoptic_clip(), _panoptic_clip(ids=(3, 9))
@@ -236,7 +236,7 @@ def test_panoptic_sequence_grid_layout_and_colours():
     for r, frames in enumerate((gt, pred)):
         for c, (sem, inst) in enumerate(frames):
             panel = img[tops[r] : tops[r] + ph, lefts[c] : lefts[c] + pw]
-            np.testing.assert_array_equal(panel, bev_panoptic(sem, inst, palette, 17, scale=scale))
+            np.testing.assert_array_equal(panel, bev_semantics(sem, palette, 17, scale=scale, instances=inst))
         # the row title is written left of the first panel, inside the row's band
         title = img[tops[r] : tops[r] + ph, : lefts[0] - gap]
         assert (title < 128).all(-1).any(), f'no title text in row {r}'

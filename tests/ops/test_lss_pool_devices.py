@@ -7,9 +7,11 @@ import pytest
 import torch
 
 from lags.models.view_transformers.lss_voxel_pool import build_pooling_plan, lss_voxel_pool
+from lags.structures import GridSpec
 from tests.conftest import device_params
 
 GRID_MIN, VOXEL, GRID = (-4.0, -4.0, -1.0), (0.5, 0.5, 0.5), (16, 16, 6)
+GRID_SPEC = GridSpec(range=GRID_MIN + (4.0, 4.0, 2.0), voxel_size=VOXEL)  # GRID voxels
 
 
 def _pool(device, dtype, seed=0, points_dtype=torch.float64):
@@ -21,7 +23,7 @@ def _pool(device, dtype, seed=0, points_dtype=torch.float64):
     )
     depth = torch.rand(bsz, ncam, nbin, h, w, generator=gen, dtype=dtype).to(device).requires_grad_(True)
     context = torch.randn(bsz, ncam, chans, h, w, generator=gen, dtype=dtype).to(device).requires_grad_(True)
-    plan = build_pooling_plan(points.to(device), GRID_MIN, VOXEL, GRID)
+    plan = build_pooling_plan(points.to(device), GRID_SPEC)
     assert plan.voxel_index.device.type == torch.device(device).type  # nothing forced to the CPU
     out = lss_voxel_pool(depth, context, plan, chunk_size=50)
     grad = torch.randn(out.shape, generator=gen, dtype=dtype).to(device)

@@ -171,3 +171,27 @@ def block_param_count(manifest: Mapping, prefix: str) -> int:
         for e in manifest['entries']
         if e['kind'] == 'param' and e['name'].startswith(prefix)
     )
+
+
+# ------------------------------------------------------------------ SGE (the streaming successor)
+#: The SGE manifests' folder: ``$SGE_OFFICIAL_MANIFESTS`` (default ``../shared/reference/official-sge``
+#: beside the repository); tests that need them skip where they are absent.
+SGE_MANIFEST_DIR = os.environ.get(
+    'SGE_OFFICIAL_MANIFESTS', osp.join(osp.dirname(_DEFAULT_REFERENCE), 'official-sge')
+)
+#: The released SGE experiments: manifest name -> (backbone, dataset, stage).
+SGE_EXPERIMENTS = {
+    f'sge-{bb}-{ds}-{st}': (bb, {'nusc': 'nus'}.get(ds, ds), st)
+    for bb in ('v99', 'r50')
+    for ds in ('nusc', 'waymo')
+    for st in ('f1p7', 'f3p5')
+}
+
+
+def load_sge_manifest(name: str) -> dict:
+    """The manifest JSON of one released SGE checkpoint (skips the test where it is absent)."""
+    path = osp.join(SGE_MANIFEST_DIR, f'manifest_{name}.json')
+    if not osp.isfile(path):
+        pytest.skip(f'official SGE manifest {path} is absent (set SGE_OFFICIAL_MANIFESTS)')
+    with open(path) as f:
+        return json.load(f)

@@ -90,7 +90,7 @@ def test_depth_net_matches_fixture(dtype):
 
 
 def test_depth_net_param_count_matches_all_manifests():
-    model = MODELS.build(dict(type='CameraAwareDepthNet'))
+    model = MODELS.build(dict(type='CameraAwareDepthNet', in_channels=256, num_bins=92))  # the paper's
     ours = sum(p.numel() for p in model.parameters())
     for name in EXPERIMENTS:
         manifest = load_manifest(name)

@@ -31,24 +31,35 @@ def build_model(cfg: Config, device: str = 'meta'):
         return MODELS.build(cfg.model)
 
 
+def build_for_counting(cfg: Config):
+    """``cfg.model`` on the meta device, on the CPU where a module cannot be built there (one that
+    checks a value with ``.item()``), as the checkpoint converter's config check does."""
+    try:
+        return build_model(cfg)
+    except (RuntimeError, NotImplementedError):
+        return build_model(cfg, device='cpu')
+
+
 def count_parameters(cfg: Config) -> dict[str, int]:
     """{stage name: parameter count} of ``cfg.model`` and ``'total'``."""
-    model = build_model(cfg)
+    model = build_for_counting(cfg)
     counts = {name: sum(p.numel() for p in child.parameters()) for name, child in model.named_children()}
     counts['total'] = sum(p.numel() for p in model.parameters())
     return counts
 
 
 def compare_with_manifest(cfg: Config, manifest: dict) -> list[dict]:
-    """One row per block of :data:`lags.release.checkpoint.PARAMETER_ROWS` (and a total): the
-    official key prefixes with their parameter count and our module path with its count."""
-    from lags.release.checkpoint import PARAMETER_ROWS, REFINER_PREFIX
+    """One row per block of :data:`lags.release.checkpoint.PARAMETER_ROWS` (an SGE manifest:
+    ``SGE_PARAMETER_ROWS``) and a total: the official key prefixes with their parameter count and our
+    module path with its count."""
+    from lags.release.checkpoint import REFINER_PREFIX, parameter_rows
 
-    model = build_model(cfg)
+    model = build_for_counting(cfg)
     ours = {name: p.numel() for name, p in model.named_parameters()}
     official = {e['name']: math.prod(e['shape']) for e in manifest['entries'] if e['kind'] == 'param'}
+    table = parameter_rows(e['name'] for e in manifest['entries'])
     rows = []
-    for official_prefixes, ours_prefix in PARAMETER_ROWS:
+    for official_prefixes, ours_prefix in table:
         theirs = sum(n for k, n in official.items() if k.startswith(official_prefixes))
         if theirs == 0 and official_prefixes == (REFINER_PREFIX,):
             theirs = None  # a stage-1 release has no refiner
@@ -61,11 +72,11 @@ def compare_with_manifest(cfg: Config, manifest: dict) -> list[dict]:
                 ours=mine,
             )
         )
-    covered = tuple(p for prefixes, _ in PARAMETER_ROWS for p in prefixes)
+    covered = tuple(p for prefixes, _ in table for p in prefixes)
     rest = sum(n for k, n in official.items() if not k.startswith(covered))
     if rest:
         rows.append(dict(official='(keys no block owns)', theirs=rest, ours_path='-', ours=0))
-    ours_rest = sum(n for k, n in ours.items() if not k.startswith(tuple(o for _, o in PARAMETER_ROWS)))
+    ours_rest = sum(n for k, n in ours.items() if not k.startswith(tuple(o for _, o in table)))
     if ours_rest:
         rows.append(dict(official='-', theirs=0, ours_path='(modules outside the blocks)', ours=ours_rest))
     rows.append(

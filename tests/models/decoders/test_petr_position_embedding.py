@@ -29,7 +29,7 @@ def test_depth_bins_hand_values():
 def test_lifted_points_project_back_to_pixel_centres():
     pe = _pe()
     l2i = make_lidar2img(1, 3)
-    pts = pe.lift((4, 6), l2i, (32, 48))  # [1, 3, 4, 6, D, 3]
+    pts = pe.points(torch.linalg.inv(l2i), (4, 6), (32, 48))  # [1, 3, 4, 6, D, 3]
     assert pts.shape == (1, 3, 4, 6, 4, 3)
     hom = torch.cat([pts, torch.ones_like(pts[..., :1])], -1)
     img = torch.einsum('bnij,bnhwdj->bnhwdi', l2i, hom)

@@ -3,6 +3,7 @@ import torch
 from mmdet3d.registry import MODELS
 
 from lags.models.encoders import COTREncoder
+from lags.models.layers import project_points
 from lags.structures import GridSpec
 from tests.models.samples import batch_samples
 
@@ -74,7 +75,8 @@ def _cotr_layer(**overrides):
 
 
 def _layer_inputs(seed: int = 0) -> dict:
-    """Voxel features (1, X*Y*Z, C) flattened x-major, their embeddings, centres and two cameras."""
+    """Voxel features (1, X*Y*Z, C) flattened x-major, their embeddings, normalised centres and their
+    reference points in two cameras."""
     from lags.models.encoders.voxel_to_gaussian_sampler import voxel_centres
 
     gen = torch.Generator().manual_seed(seed)
@@ -82,13 +84,14 @@ def _layer_inputs(seed: int = 0) -> dict:
     coords = voxel_centres(torch.arange(n), NB_GRID, NB_RANGE)[None]
     lo, hi = torch.tensor(NB_RANGE[:3]), torch.tensor(NB_RANGE[3:])
     _, img_feats, lidar2img = small_scene(channels=C, seed=seed)
+    ref_points, ref_valid = project_points(coords, lidar2img, IMG_SHAPE)
     return dict(
         query=torch.randn(1, n, C, generator=gen),
         query_pos=torch.randn(1, n, C, generator=gen),
-        coords=coords,
         ref01=(coords - lo) / (hi - lo),
         img_feats=[f.detach() for f in img_feats],
-        lidar2img=lidar2img,
+        ref_points=ref_points,
+        ref_valid=ref_valid,
     )
 
 
@@ -98,12 +101,11 @@ def _run_layer(layer, inputs: dict, query: torch.Tensor | None = None) -> torch.
         return layer(
             inputs['query'] if query is None else query,
             inputs['query_pos'],
-            inputs['coords'],
             inputs['ref01'],
             NB_GRID,
             inputs['img_feats'],
-            inputs['lidar2img'],
-            IMG_SHAPE,
+            inputs['ref_points'],
+            inputs['ref_valid'],
         )
 
 

@@ -85,7 +85,7 @@ def test_shapes_softmax_and_errors():
 
 
 def test_released_defaults():
-    head = MODELS.build(dict(type='CameraAwareDepthNet'))
+    head = MODELS.build(dict(type='CameraAwareDepthNet', in_channels=256, num_bins=92))  # the paper's
     assert head.needs_camera_params and head.num_bins == 92 and head.context_channels == 256
     assert sum(p.numel() for p in head.parameters()) == 6_857_342
     assert len(head.depth_blocks) == 3 and len(head.aspp.branches) == 4

@@ -6,10 +6,12 @@ import pytest
 import torch
 
 from lags.models.view_transformers import build_pooling_plan, lss_voxel_pool, voxel_coords
+from lags.structures import GridSpec
 
 GRID_MIN = (-1.0, -2.0, 0.0)
 VOXEL = (0.5, 1.0, 0.25)
 GRID = (4, 3, 2)  # covers x [-1, 1), y [-2, 1), z [0, 0.5)
+GRID_SPEC = GridSpec(range=GRID_MIN + (1.0, 1.0, 0.5), voxel_size=VOXEL)
 
 
 def _random_case(seed: int, bsz=2, ncam=2, nbin=3, h=2, w=3, chans=4):
@@ -37,7 +39,7 @@ def _reference(points, depth, context):
 @pytest.mark.parametrize('chunk_size', [1, 7, 65536])
 def test_pool_matches_dense_reference(chunk_size):
     points, depth, context = _random_case(0)
-    plan = build_pooling_plan(points, GRID_MIN, VOXEL, GRID)
+    plan = build_pooling_plan(points, GRID_SPEC)
     out = lss_voxel_pool(depth, context, plan, chunk_size=chunk_size)
     ref = _reference(points, depth, context)
     assert out.shape == ref.shape == (2, 4, *GRID)
@@ -51,7 +53,7 @@ def test_pool_matches_dense_reference(chunk_size):
 
 def test_pool_gradcheck():
     points, depth, context = _random_case(1, bsz=1, ncam=2, nbin=3, h=2, w=2, chans=3)
-    plan = build_pooling_plan(points, GRID_MIN, VOXEL, GRID)
+    plan = build_pooling_plan(points, GRID_SPEC)
     depth.requires_grad_(True)
     context.requires_grad_(True)
     assert torch.autograd.gradcheck(lambda d, c: lss_voxel_pool(d, c, plan, chunk_size=3), (depth, context))
@@ -73,7 +75,7 @@ def test_grid_faces_and_batches(rounding):
         dtype=torch.float64,
     )
     points = torch.stack([pts, pts.flip(0)]).view(2, 1, 1, 1, 5, 3)
-    plan = build_pooling_plan(points, GRID_MIN, VOXEL, GRID, rounding=rounding)
+    plan = build_pooling_plan(points, GRID_SPEC, rounding=rounding)
     depth = torch.ones(2, 1, 1, 1, 5, dtype=torch.float64)
     context = torch.arange(1.0, 11.0, dtype=torch.float64).view(2, 1, 1, 1, 5)
     out = lss_voxel_pool(depth, context, plan)[:, 0]
@@ -104,7 +106,7 @@ def test_voxel_coords_truncate_in_the_points_dtype():
 
 def test_output_layout_and_float32():
     points, depth, context = _random_case(2)
-    plan = build_pooling_plan(points, GRID_MIN, VOXEL, GRID)
+    plan = build_pooling_plan(points, GRID_SPEC)
     out = lss_voxel_pool(depth.float(), context.float(), plan)
     assert out.dtype == torch.float32
     assert out.is_contiguous(memory_format=torch.channels_last_3d)
@@ -115,7 +117,7 @@ def test_output_layout_and_float32():
 
 def test_pool_rejects_bad_input():
     points, depth, context = _random_case(3)
-    plan = build_pooling_plan(points, GRID_MIN, VOXEL, GRID)
+    plan = build_pooling_plan(points, GRID_SPEC)
     with pytest.raises(ValueError, match='pooling plan was built for'):
         lss_voxel_pool(depth[:, :, :2], context, plan)
     with pytest.raises(ValueError, match='context must have shape'):
@@ -125,4 +127,4 @@ def test_pool_rejects_bad_input():
     with pytest.raises(ValueError, match='dtypes differ'):
         lss_voxel_pool(depth.float(), context, plan)
     with pytest.raises(ValueError, match=r'\(B, N, D, h, w, 3\)'):
-        build_pooling_plan(points[..., :2], GRID_MIN, VOXEL, GRID)
+        build_pooling_plan(points[..., :2], GRID_SPEC)

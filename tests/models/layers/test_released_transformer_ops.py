@@ -12,9 +12,13 @@ from lags.models.layers import (
     LaGSHierarchicalGaussianLayer,
     LaGSHierarchicalGaussianTransformer,
     LaGSMultiViewDeformableCrossAttention,
+    LaGSPostNormAttention,
+    LaGSPostNormFFN,
+    LaGSSlidingWindowSelfAttention,
     SMSALayer,
     project_keypoints,
 )
+from lags.models.layers.post_norm_residual import PostNormResidual
 
 
 def test_unseen_queries_get_the_output_bias_only():
@@ -185,3 +189,29 @@ def test_layer_state_dict_keys_follow_the_released_op_order():
     assert tuple(order) == LAYER_OPS
     fine = LaGSHierarchicalGaussianLayer(embed_dims=16, num_heads=2, stream_names=('fine',))
     assert tuple(dict.fromkeys(k.split('.')[0] for k in fine.state_dict())) == FINE_ONLY_OPS
+
+
+@pytest.mark.parametrize(
+    'op',
+    [
+        LaGSMultiViewDeformableCrossAttention,
+        LaGSPostNormAttention,
+        LaGSSlidingWindowSelfAttention,
+        SMSALayer,
+    ],
+)
+def test_every_multi_head_op_names_itself_when_the_heads_do_not_divide_the_width(op):
+    with pytest.raises(ValueError, match=rf'{op.__name__}: embed_dims 10 % num_heads 4 != 0'):
+        op(embed_dims=10, num_heads=4)
+
+
+def test_post_norm_ops_share_one_residual():
+    """norm(x + dropout(branch)) in every op: the FFN's output is its residual of its own branch."""
+    torch.manual_seed(0)
+    ffn = LaGSPostNormFFN(embed_dims=8, hidden_dims=4).eval()
+    assert isinstance(ffn, PostNormResidual)
+    x = torch.randn(2, 3, 8)
+    branch = ffn.fc_out(ffn.act(ffn.fc_in(x)))
+    torch.testing.assert_close(
+        ffn(x), torch.nn.functional.layer_norm(x + branch, (8,), ffn.norm.weight, ffn.norm.bias)
+    )

@@ -3,7 +3,7 @@
 import pytest
 
 import lags  # noqa: F401  (registration)
-from lags.models.layers import LaGSSpatialCrossAttention
+from lags.models.layers import LaGSMultiViewDeformableCrossAttention
 from lags.models.utils import inject_shared
 from lags.structures import GridSpec
 
@@ -43,21 +43,23 @@ def test_a_conflicting_value_raises_naming_module_key_and_both_values():
     msg = '_Takes: embed_dims=32 in its config conflicts with the shared value 16'
     with pytest.raises(ValueError, match=msg):
         inject_shared(dict(type=_Takes, embed_dims=32), embed_dims=16)
-    msg = "LaGSSpatialCrossAttention: num_levels=2 .* 1; remove 'num_levels'"
+    msg = "LaGSMultiViewDeformableCrossAttention: num_levels=2 .* 1; remove 'num_levels'"
     with pytest.raises(ValueError, match=msg):
-        inject_shared(dict(type='LaGSSpatialCrossAttention', num_levels=2), num_levels=1)
+        inject_shared(dict(type='LaGSMultiViewDeformableCrossAttention', num_levels=2), num_levels=1)
 
 
 def test_a_key_the_module_does_not_take_raises_type_error():
-    with pytest.raises(TypeError, match=r"LaGSSpatialCrossAttention does not take the shared value 'grid'"):
-        inject_shared(dict(type='LaGSSpatialCrossAttention'), embed_dims=8, grid=GRID)
+    with pytest.raises(
+        TypeError, match=r"LaGSMultiViewDeformableCrossAttention does not take the shared value 'grid'"
+    ):
+        inject_shared(dict(type='LaGSMultiViewDeformableCrossAttention'), embed_dims=8, grid=GRID)
     # A module with **kwargs takes every key.
     assert inject_shared(dict(type=_TakesAnything), grid=GRID)['grid'] is GRID
 
 
 def test_optional_keys_are_skipped_where_not_taken_and_set_where_taken():
-    out = inject_shared(dict(type='LaGSSpatialCrossAttention'), embed_dims=8, **{'?grid': GRID})
-    assert out == dict(type='LaGSSpatialCrossAttention', embed_dims=8)
+    out = inject_shared(dict(type='LaGSMultiViewDeformableCrossAttention'), embed_dims=8, **{'?grid': GRID})
+    assert out == dict(type='LaGSMultiViewDeformableCrossAttention', embed_dims=8)
     out = inject_shared(dict(type=_Takes), **{'?grid': GRID})
     assert out == dict(type=_Takes, grid=GRID) and '?grid' not in out
     with pytest.raises(ValueError, match='conflicts'):  # optional does not mean unchecked
@@ -65,12 +67,12 @@ def test_optional_keys_are_skipped_where_not_taken_and_set_where_taken():
 
 
 def test_default_type_and_missing_or_unknown_types():
-    assert inject_shared(None, 'LaGSSpatialCrossAttention', embed_dims=8) == dict(
-        type='LaGSSpatialCrossAttention', embed_dims=8
+    assert inject_shared(None, 'LaGSMultiViewDeformableCrossAttention', embed_dims=8) == dict(
+        type='LaGSMultiViewDeformableCrossAttention', embed_dims=8
     )
-    out = inject_shared(dict(num_points=2), 'LaGSSpatialCrossAttention')
-    assert out == dict(type='LaGSSpatialCrossAttention', num_points=2)
-    assert inject_shared(dict(type=_Takes), 'LaGSSpatialCrossAttention')['type'] is _Takes
+    out = inject_shared(dict(num_points=2), 'LaGSMultiViewDeformableCrossAttention')
+    assert out == dict(type='LaGSMultiViewDeformableCrossAttention', num_points=2)
+    assert inject_shared(dict(type=_Takes), 'LaGSMultiViewDeformableCrossAttention')['type'] is _Takes
     with pytest.raises(ValueError, match='has no "type"'):
         inject_shared(dict(embed_dims=8), embed_dims=8)
     with pytest.raises(KeyError, match='NoSuchModule'):
@@ -80,6 +82,8 @@ def test_default_type_and_missing_or_unknown_types():
 def test_the_result_builds_the_module():
     from mmdet3d.registry import MODELS
 
-    cfg = inject_shared(dict(num_heads=2, num_points=2), 'LaGSSpatialCrossAttention', embed_dims=8)
+    cfg = inject_shared(
+        dict(num_heads=2, num_points=2), 'LaGSMultiViewDeformableCrossAttention', embed_dims=8
+    )
     sca = MODELS.build(cfg)
-    assert isinstance(sca, LaGSSpatialCrossAttention) and sca.attn.embed_dims == 8
+    assert isinstance(sca, LaGSMultiViewDeformableCrossAttention) and sca.embed_dims == 8

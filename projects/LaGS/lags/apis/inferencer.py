@@ -11,7 +11,8 @@ output is read from the returned data sample: ``pred_pano_sem`` / ``pred_pano_in
 single-frame model alike) and, on request (``predict(return_gaussians=True)``), ``pred_gaussians``
 and ``pred_occupancy``.
 
-State per inferencer: the tracker's state (``model.tracker.get_state()``) and the torch
+State per inferencer: the tracker's state (``model.tracker.get_state()``; an SGE model's
+``model.sequence_state.get_state()``, its Gaussian memory and tracker) and the torch
 random-number state are saved after every successful step and put back (``set_state``) before the
 next one, so two inferencers never share a sequence, even over one model object; the model's
 tracker is left as it was found. The random state matters: at test time the encoder's
@@ -263,8 +264,11 @@ class LaGSInferencer(BaseInferencer):
     # ------------------------------------------------------------------ state
     @property
     def _tracker(self):
-        """The model's stateful tracker (``LaGSTracking`` / ``LaGSAssociationTracker``; None: ``LaGS``)."""
-        return getattr(self.model, 'tracker', None)
+        """What the model carries between frames: its ``sequence_state`` (SGE: the Gaussian memory and
+        the tracker), else its stateful tracker (``LaGSTracking`` / ``LaGSAssociationTracker``; None:
+        ``LaGS``)."""
+        state = getattr(self.model, 'sequence_state', None)
+        return state if state is not None else getattr(self.model, 'tracker', None)
 
     def _fresh_state(self) -> dict | None:
         """The state of a reset tracker (a new sequence); the model's tracker is left as it was."""

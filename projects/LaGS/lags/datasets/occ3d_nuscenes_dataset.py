@@ -66,6 +66,10 @@ class Occ3DPanopticNuScenesDataset(Det3DDataset):
             seeds per worker) and give it to every frame of the clip as ``aug_seed``, so that
             ``LaGSImageAug`` draws the same augmentation for all frames (the release augments a
             stage-2 clip once). False: each frame draws its own.
+        pad_sequence_start: training clips end at every frame of a scene: a clip that would begin
+            before the scene's first frame repeats that frame (the same ``token``), as the release's
+            multi-frame loader does (SGE's warm-up skips the repeats). False: only whole windows of
+            ``num_frames`` frames.
         Other arguments: see mmdet3d ``Det3DDataset``.
     """
 
@@ -86,12 +90,14 @@ class Occ3DPanopticNuScenesDataset(Det3DDataset):
         filter_empty_gt: bool = False,
         box_type_3d: str = 'LiDAR',
         clip_shared_aug: bool = False,
+        pad_sequence_start: bool = False,
         **kwargs,
     ) -> None:
         if num_frames < 1:
             raise ValueError(f'num_frames must be >= 1, got {num_frames}')
         self.num_frames = num_frames
         self.clip_shared_aug = clip_shared_aug
+        self.pad_sequence_start = pad_sequence_start
         self.camera_names = tuple(camera_names) if camera_names is not None else self.DEFAULT_CAMERAS
         self._clips: list[list[int]] = []
         self._scenes: list[list[int]] = []
@@ -189,11 +195,13 @@ class Occ3DPanopticNuScenesDataset(Det3DDataset):
         self._scenes = [[i for i, _ in frames] for frames in scenes.values()]
         t = 1 if self.test_mode else self.num_frames
         clips = []
+        pad = self.pad_sequence_start and not self.test_mode
         for frames in scenes.values():
-            for k in range(len(frames) - t + 1):
-                window = frames[k : k + t]
+            for k in range(-(t - 1) if pad else 0, len(frames) - t + 1):
+                # a window starting before the scene repeats its first frame (pad_sequence_start)
+                window = [frames[max(j, 0)] for j in range(k, k + t)]
                 # consecutive frame indices only: a gap in a scene is not a clip
-                if window[-1][1] - window[0][1] == t - 1:
+                if window[-1][1] - window[0][1] == t - 1 - max(-k, 0):
                     clips.append([i for i, _ in window])
         self._clips = clips
 

@@ -151,32 +151,26 @@ def bev_semantics(
     free_label: int,
     mask: np.ndarray | None = None,
     scale: int = 1,
+    instances: np.ndarray | None = None,
 ) -> np.ndarray:
-    """BEV of an (X, Y, Z) class grid: (X * scale, Y * scale, 3) uint8 RGB.
+    """BEV of an (X, Y, Z) class grid, or of a panoptic one with ``instances``: (X * scale, Y * scale,
+    3) uint8 RGB.
 
     Each column takes the palette colour of its top-most voxel that is not ``free_label`` (and
     inside ``mask`` when given); empty columns are :data:`EMPTY_COLOR`, classes beyond the
-    palette :data:`UNKNOWN_COLOR`.
+    palette :data:`UNKNOWN_COLOR`. With the (X, Y, Z) track ids ``instances``, a column whose top
+    voxel is a thing (id > 0) takes the :func:`instance_colors` colour of its id instead, so an
+    object keeps its colour over time.
     """
     semantics = np.asarray(semantics)
     if semantics.ndim != 3:
         raise ValueError(f'semantics must be (X, Y, Z), got shape {semantics.shape}')
-    colors, _, _ = _semantic_columns(semantics, palette, free_label, mask)
-    return _to_bev_image(colors, scale)
-
-
-def _semantic_columns(
-    semantics: np.ndarray, palette: Sequence[Sequence[int]], free_label: int, mask: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The top-down view of an (X, Y, Z) class grid shared by :func:`bev_semantics` and
-    :func:`bev_panoptic`.
-
-    Returns:
-        (X, Y, 3) uint8 palette colour of each column's top-most voxel that is not ``free_label``
-        (and inside ``mask``), :data:`EMPTY_COLOR` / :data:`UNKNOWN_COLOR` as in
-        :func:`bev_semantics`; (X, Y) bool whether the column has such a voxel; the (X, Y, Z) bool
-        voxels that count.
-    """
+    if instances is not None:
+        instances = np.asarray(instances)
+        if semantics.shape != instances.shape:
+            raise ValueError(
+                f'semantics {semantics.shape} and instances {instances.shape} must be equal (X, Y, Z)'
+            )
     valid = semantics != free_label
     if mask is not None:
         mask = np.asarray(mask)
@@ -187,7 +181,13 @@ def _semantic_columns(
     lut = np.array(list(palette) + [UNKNOWN_COLOR], dtype=np.uint8)
     idx = np.where((top >= 0) & (top < len(palette)), top, len(palette))
     colors = np.where(any_valid[..., None], lut[idx], np.array(EMPTY_COLOR, dtype=np.uint8)).astype(np.uint8)
-    return colors, any_valid, valid
+    if instances is not None:
+        top_inst, _ = _top_down(instances.astype(np.int64), valid)
+        things = any_valid & (top_inst > 0)
+        ids = np.unique(top_inst[things])
+        if len(ids):
+            colors[things] = instance_colors(ids)[np.searchsorted(ids, top_inst[things])]
+    return _to_bev_image(colors, scale)
 
 
 def bev_instances(instances: np.ndarray, mask: np.ndarray | None = None, scale: int = 1) -> np.ndarray:
@@ -454,34 +454,6 @@ __all__ = [
 ]
 
 
-def bev_panoptic(
-    semantics: np.ndarray,
-    instances: np.ndarray,
-    palette: Sequence[Sequence[int]],
-    free_label: int,
-    mask: np.ndarray | None = None,
-    scale: int = 1,
-) -> np.ndarray:
-    """BEV of a panoptic (X, Y, Z) grid: stuff in its palette colour, thing voxels (id > 0) in the
-    :func:`instance_colors` colour of their track id, so an object keeps its colour over time.
-
-    Returns:
-        (X * scale, Y * scale, 3) uint8 RGB; each column shows its top-most non-free voxel.
-    """
-    semantics, instances = np.asarray(semantics), np.asarray(instances)
-    if semantics.shape != instances.shape or semantics.ndim != 3:
-        raise ValueError(
-            f'semantics {semantics.shape} and instances {instances.shape} must be equal (X, Y, Z)'
-        )
-    colors, any_valid, valid = _semantic_columns(semantics, palette, free_label, mask)
-    top_inst, _ = _top_down(instances.astype(np.int64), valid)
-    things = any_valid & (top_inst > 0)
-    ids = np.unique(top_inst[things])
-    if len(ids):
-        colors[things] = instance_colors(ids)[np.searchsorted(ids, top_inst[things])]
-    return _to_bev_image(colors, scale)
-
-
 def render_panoptic_sequence(
     rows: Sequence[tuple[str, Sequence[tuple[np.ndarray, np.ndarray]]]],
     palette: Sequence[Sequence[int]],
@@ -502,7 +474,10 @@ def render_panoptic_sequence(
     """
     if not rows or len({len(frames) for _, frames in rows}) != 1:
         raise ValueError('render_panoptic_sequence needs rows with the same, non-zero number of frames')
-    panels = [[bev_panoptic(s, i, palette, free_label, scale=scale) for s, i in frames] for _, frames in rows]
+    panels = [
+        [bev_semantics(s, palette, free_label, scale=scale, instances=i) for s, i in frames]
+        for _, frames in rows
+    ]
     ph, pw = panels[0][0].shape[:2]
     title_w = 110
     height = len(rows) * (ph + gap) + gap

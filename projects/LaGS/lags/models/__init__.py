@@ -8,6 +8,7 @@ from . import (  # noqa: F401  (registration)
     losses,
     necks,
     task_modules,
+    temporal,
     trackers,
     tracking_heads,
     view_transformers,

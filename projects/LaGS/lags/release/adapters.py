@@ -10,6 +10,7 @@ from torch import Tensor
 
 from .common import ReleasedKeyError
 from .depth_net import convert_depth_net
+from .ego_motion import convert_ego_motion
 from .image import convert_img_backbone, convert_img_neck
 from .st_reasoner import convert_st_reasoner
 from .tracking_head import TOP_LEVEL_PREFIXES, convert_tracking_head
@@ -41,6 +42,18 @@ def refiner(parts: Parts, variant) -> dict[str, Tensor]:
 
 def encoder(parts: Parts, variant) -> dict[str, Tensor]:
     return convert_encoder(parts)
+
+
+#: The streams SGE decodes into Gaussians (its release has no coarse Gaussian decoders).
+SGE_DECODE_STREAMS = ('fine',)
+
+
+def sge_encoder(parts: Parts, variant) -> dict[str, Tensor]:
+    return convert_encoder(parts, decode_streams=SGE_DECODE_STREAMS)
+
+
+def ego_motion(parts: Parts, variant) -> dict[str, Tensor]:
+    return convert_ego_motion(parts['ego_motion_compensation.'])
 
 
 def decoder(parts: Parts, variant) -> dict[str, Tensor]:

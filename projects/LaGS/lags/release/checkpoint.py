@@ -6,6 +6,9 @@ EMA-averaged weights under ``state_dict`` with no key prefix (LightningModule at
 says, for every block of the released model, which released key prefixes it owns, where the block sits
 in our :class:`~lags.models.detectors.LaGS` and which per-block mapping converts its keys; every
 released key must be consumed by exactly one block and every key of our model produced by one.
+The released SGE checkpoints (``sge-<v99|r50>-<nusc|waymo>-<f1p7|f3p5>.ckpt``, the streaming successor
+in the same repository, docs/sge.md) use :data:`SGE_BLOCKS`: no coarse Gaussian decoders, plus the
+ego-motion compensation; :func:`detect_family` tells the two apart.
 
 Used by ``tools/convert_official_checkpoint.py`` and ``tools/analysis/count_params.py --official``.
 """
@@ -41,22 +44,38 @@ REFINER_PREFIX = 'st_reasoner.'
 #: Released key whose first dimension is the number of occupancy classes (nuScenes 18, Waymo 16).
 OCC_CLASSES_KEY = 'voxel_predictor.2.weight'
 DATASET_BY_OCC_CLASSES = {18: 'nuscenes', 16: 'waymo'}
+#: SGE (the streaming successor, released in the same repository): its feature-aware ego-motion
+#: compensation, and the coarse Gaussian decoders it removes (LaGS has them).
+SGE_MARKER = 'ego_motion_compensation.update_gate'
+EMC_PREFIX = 'ego_motion_compensation.'
+COARSE_DECODER_PREFIX = 'cls_decoder_gauss.coarse.'
+FINE_DECODER_PREFIX = 'cls_decoder_gauss.fine.'
+FAMILIES = ('lags', 'sge')
+#: How messages name them, with their article.
+FAMILY_NAMES = {'lags': 'a LaGS', 'sge': 'an SGE'}
+#: Stage names of the two families (stage 1 / stage 2 with the refiner).
+STAGES = {'lags': ('f1', 'f3'), 'sge': ('f1p7', 'f3p5')}
 #: Written into the converted checkpoint's ``meta`` so a second conversion is refused clearly.
 CONVERTER_TAG = 'lags.release.checkpoint'
 
 
 @dataclass(frozen=True)
 class ReleasedVariant:
-    """What a released checkpoint is: image backbone, dataset and stage."""
+    """What a released checkpoint is: method family, image backbone, dataset and stage."""
 
     backbone: str  # 'v99' | 'r50'
     dataset: str  # 'nuscenes' | 'waymo'
-    stage: str  # 'f1' (single frame, stage 1) | 'f3' (tracking with the ST-Refiner, stage 2)
+    # LaGS: 'f1' (single frame, stage 1) | 'f3' (tracking with the ST-Refiner, stage 2);
+    # SGE: 'f1p7' (stage 1) | 'f3p5' (stage 2, with the ST-Refiner)
+    stage: str
     num_occ_classes: int
+    family: str = 'lags'  # 'lags' | 'sge' (the streaming successor)
 
     @property
     def name(self) -> str:
         data = 'nusc' if self.dataset == 'nuscenes' else self.dataset
+        if self.family == 'sge':
+            return f'sge-{self.backbone}-{data}-{self.stage}'
         return f'lags_2s-{self.backbone}-{data}-{self.stage}'
 
 
@@ -91,6 +110,14 @@ BLOCKS: tuple[ReleasedBlock, ...] = (
 )
 
 
+#: SGE's released model: LaGS's blocks with the encoder decoding only the fine stream, plus the
+#: feature-aware ego-motion compensation (absent in the identity-EMC ablation) in the encoder.
+SGE_BLOCKS: tuple[ReleasedBlock, ...] = tuple(
+    ReleasedBlock(b.released, b.ours, adapters.sge_encoder) if b.ours == 'encoder.' else b for b in BLOCKS
+) + (ReleasedBlock((EMC_PREFIX,), 'encoder.ego_motion.', adapters.ego_motion, optional=True),)
+BLOCKS_BY_FAMILY = {'lags': BLOCKS, 'sge': SGE_BLOCKS}
+
+
 #: Finer rows for parameter reports (``count_params.py --official``): released prefixes -> our module.
 PARAMETER_ROWS: tuple[tuple[tuple[str, ...], str], ...] = (
     (('img_backbone.',), 'img_backbone.'),
@@ -106,8 +133,49 @@ PARAMETER_ROWS: tuple[tuple[tuple[str, ...], str], ...] = (
 )
 
 
-def detect_variant(state: Mapping[str, Tensor], source: str = 'checkpoint') -> ReleasedVariant:
-    """Backbone, dataset and stage of a released state dict (from its keys and one class-count shape)."""
+#: SGE's rows: LaGS's and the ego-motion compensation.
+SGE_PARAMETER_ROWS = PARAMETER_ROWS + (((EMC_PREFIX,), 'encoder.ego_motion.'),)
+
+
+def detect_family(keys, source: str = 'checkpoint', family: str | None = None) -> str:
+    """``'sge'`` when the keys hold the ego-motion compensation or the fine Gaussian decoders without the
+    coarse ones (SGE removes them), else ``'lags'``; ``family`` (``--variant``) must agree with the keys."""
+    keys = list(keys)
+    has_emc = any(k.startswith(EMC_PREFIX) for k in keys)
+    has_coarse = any(k.startswith(COARSE_DECODER_PREFIX) for k in keys)
+    has_fine = any(k.startswith(FINE_DECODER_PREFIX) for k in keys)
+    if has_emc and has_coarse:
+        raise ReleasedKeyError(
+            f'{source}: holds both {EMC_PREFIX}* (SGE) and {COARSE_DECODER_PREFIX}* (LaGS): neither release'
+        )
+    detected = 'sge' if has_emc or (has_fine and not has_coarse) else 'lags'
+    if family is not None:
+        if family not in FAMILIES:
+            raise ReleasedKeyError(f'variant {family!r} is not one of {FAMILIES}')
+        if family != detected:
+            why = (
+                f'it has no {SGE_MARKER!r} and holds the coarse Gaussian decoders {COARSE_DECODER_PREFIX}*'
+                if detected == 'lags'
+                else f'it lacks the coarse Gaussian decoders {COARSE_DECODER_PREFIX}*'
+                + (f' and holds {SGE_MARKER!r}' if has_emc else '')
+            )
+            raise ReleasedKeyError(
+                f'{source}: given as {FAMILY_NAMES[family]} checkpoint (--variant {family}), but {why}: '
+                f'{FAMILY_NAMES[detected]} checkpoint'
+            )
+    return detected
+
+
+def parameter_rows(keys) -> tuple[tuple[tuple[str, ...], str], ...]:
+    """The parameter-report rows of a released key set (a manifest's or a checkpoint's)."""
+    return SGE_PARAMETER_ROWS if detect_family(keys) == 'sge' else PARAMETER_ROWS
+
+
+def detect_variant(
+    state: Mapping[str, Tensor], source: str = 'checkpoint', family: str | None = None
+) -> ReleasedVariant:
+    """Family, backbone, dataset and stage of a released state dict (from its keys and one class-count
+    shape); ``family`` forces LaGS / SGE (it must agree with the keys)."""
     if V99_MARKER in state:
         backbone = 'v99'
     elif R50_MARKER in state:
@@ -125,8 +193,9 @@ def detect_variant(state: Mapping[str, Tensor], source: str = 'checkpoint') -> R
             f'{source}: {OCC_CLASSES_KEY!r} has {num_classes} classes; the released models have '
             f'{sorted(DATASET_BY_OCC_CLASSES)} (nuScenes / Waymo)'
         )
-    stage = 'f3' if any(k.startswith(REFINER_PREFIX) for k in state) else 'f1'
-    return ReleasedVariant(backbone, DATASET_BY_OCC_CLASSES[num_classes], stage, num_classes)
+    family = detect_family(state, source, family)
+    stage = STAGES[family][int(any(k.startswith(REFINER_PREFIX) for k in state))]
+    return ReleasedVariant(backbone, DATASET_BY_OCC_CLASSES[num_classes], stage, num_classes, family)
 
 
 def read_released_checkpoint(path: str, raw: bool = False) -> tuple[dict[str, Tensor], dict]:
@@ -182,8 +251,11 @@ def read_released_checkpoint(path: str, raw: bool = False) -> tuple[dict[str, Te
     return state, extras
 
 
-def convert_released_state(state: Mapping[str, Tensor], source: str = 'checkpoint') -> OrderedDict:
-    """Maps every key of a released state dict to our detector's keys (see :data:`BLOCKS`).
+def convert_released_state(
+    state: Mapping[str, Tensor], source: str = 'checkpoint', family: str | None = None
+) -> OrderedDict:
+    """Maps every key of a released state dict to our detector's keys (:data:`BLOCKS`; an SGE
+    checkpoint, detected or forced by ``family``: :data:`SGE_BLOCKS`).
 
     Returns:
         OrderedDict: our keys -> tensors (every released value lands in exactly one of them).
@@ -192,9 +264,10 @@ def convert_released_state(state: Mapping[str, Tensor], source: str = 'checkpoin
         ReleasedKeyError: keys no block owns, a required block that is absent, or a block mapping that
             leaves keys unconverted.
     """
-    variant = detect_variant(state, source)
+    variant = detect_variant(state, source, family)
+    blocks = BLOCKS_BY_FAMILY[variant.family]
     owned: dict[str, str] = {}
-    for block in BLOCKS:
+    for block in blocks:
         for prefix in block.released:
             owned[prefix] = block.ours
     stray = [k for k in state if not any(k.startswith(p) for p in owned)]
@@ -203,7 +276,7 @@ def convert_released_state(state: Mapping[str, Tensor], source: str = 'checkpoin
             f'{source}: unexpected key(s) no block of the released model owns: {stray[:20]}'
         )
     out: OrderedDict[str, Tensor] = OrderedDict()
-    for block in BLOCKS:
+    for block in blocks:
         parts = {
             prefix: {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
             for prefix in block.released
@@ -234,6 +307,23 @@ def check_dataset(variant: ReleasedVariant, num_occ_classes: int, config: str) -
             f'the checkpoint is a {variant.dataset} model ({variant.num_occ_classes} occupancy classes) but '
             f'{config} builds {num_occ_classes} classes: use the '
             f'{"Waymo" if variant.dataset == "waymo" else "nuScenes"} config'
+        )
+
+
+def model_family(model: nn.Module) -> str:
+    """``'sge'`` for a model whose encoder keeps a fine-Gaussian memory (``SGEEncoder``), else ``'lags'``."""
+    encoder = getattr(model, 'encoder', None)
+    return 'sge' if hasattr(encoder, 'ego_motion') and hasattr(encoder, 'decode_streams') else 'lags'
+
+
+def check_family(variant: ReleasedVariant, model: nn.Module, config: str) -> None:
+    """Refuses a LaGS checkpoint for an SGE config and vice versa, before any key is compared."""
+    family = model_family(model)
+    if variant.family != family:
+        hint = 'configs/sge/sge_*' if variant.family == 'sge' else 'configs/lags/lags-2s_*'
+        raise ReleasedKeyError(
+            f'the checkpoint is {FAMILY_NAMES[variant.family]} release ({variant.name}) but {config} builds '
+            f'{FAMILY_NAMES[family]} model ({type(model.encoder).__name__}): use a {hint} config'
         )
 
 

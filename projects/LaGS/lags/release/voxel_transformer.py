@@ -104,7 +104,9 @@ def _per_stream(state: Mapping[str, Tensor], stream: str) -> dict[str, Tensor]:
 
 
 def convert_encoder(
-    parts: Mapping[str, Mapping[str, Tensor]], stream_order: Sequence[str] = ('fine', 'coarse')
+    parts: Mapping[str, Mapping[str, Tensor]],
+    stream_order: Sequence[str] = ('fine', 'coarse'),
+    decode_streams: Sequence[str] | None = None,
 ) -> dict[str, Tensor]:
     """The released encoder's blocks -> the state dict of a :class:`LatentGaussianEncoder` built with
     the released options (``transformer``, per-stream query projections and MLP heads,
@@ -118,6 +120,9 @@ def convert_encoder(
     Args:
         parts: released prefix (``'voxel_transformer.'`` ...) -> that block's keys, prefix removed.
         stream_order: the encoder's streams in config order.
+        decode_streams: the streams with Gaussian decoders, ``heads.{j}`` = stream ``decode_streams[j]``
+            (SGE: ``('fine',)``, its release has no coarse decoders); None: every stream (LaGS,
+            ``heads.{i}`` in ``stream_order``).
 
     Raises:
         ReleasedKeyError: a missing block, a stream without keys or a key no mapping covers (also keys
@@ -127,22 +132,29 @@ def convert_encoder(
     if missing:
         raise ReleasedKeyError(f'encoder: no keys under {missing}')
     streams = tuple(stream_order)
-    for prefix in (
-        'gaussian_pyramid_projs.',
-        'cls_decoder_gauss.',
-        'reg_decoder_gauss.',
-        'emb_decoder_gauss.',
+    decoded = streams if decode_streams is None else tuple(decode_streams)
+    for prefix, allowed in (
+        ('gaussian_pyramid_projs.', streams),
+        ('cls_decoder_gauss.', decoded),
+        ('reg_decoder_gauss.', decoded),
+        ('emb_decoder_gauss.', decoded),
     ):
-        extra = sorted({k.split('.', 1)[0] for k in parts[prefix]} - set(streams))
+        extra = sorted({k.split('.', 1)[0] for k in parts[prefix]} - set(allowed))
         if extra:
-            raise ReleasedKeyError(f'{prefix}: streams {extra} are not among the encoder streams {streams}')
+            raise ReleasedKeyError(
+                f'{prefix}: streams {extra} are not among the encoder streams {allowed}'
+                + ('' if decode_streams is None else ' that the model decodes into Gaussians')
+            )
     out: dict[str, Tensor] = {}
     for idx, stream in enumerate(streams):
         proj = _per_stream(parts['gaussian_pyramid_projs.'], stream)
-        heads = [_per_stream(parts[f'{kind}_decoder_gauss.'], stream) for kind in ('cls', 'reg', 'emb')]
-        if not proj or not all(heads):
-            raise ReleasedKeyError(f'encoder: stream {stream!r} has no projection or decoder keys')
+        if not proj:
+            raise ReleasedKeyError(f'encoder: stream {stream!r} has no projection keys')
         out.update({f'query_projs.{idx}.{k}': v for k, v in convert_query_projection(proj).items()})
+    for idx, stream in enumerate(decoded):
+        heads = [_per_stream(parts[f'{kind}_decoder_gauss.'], stream) for kind in ('cls', 'reg', 'emb')]
+        if not all(heads):
+            raise ReleasedKeyError(f'encoder: stream {stream!r} has no decoder keys')
         out.update({f'heads.{idx}.{k}': v for k, v in convert_gaussian_head(*heads).items()})
     transformer = convert_voxel_transformer(parts['voxel_transformer.'])
     out.update({f'transformer.{k}': v for k, v in transformer.items()})

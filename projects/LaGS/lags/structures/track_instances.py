@@ -8,13 +8,13 @@ fields are spelled out here as a typed dataclass.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
+from ._field_checks import TensorFields, size_of
 from .panoptic_classes import NO_GT
 
 BOX_DIMS = 9  # [x, y, z, l, w, h, yaw, vx, vy]: metres, radians, m/s
@@ -47,7 +47,7 @@ _BOOL_FIELDS = ('hist_valid', 'future_valid')
 
 
 @dataclass(frozen=True)
-class LaGSTrackInstances:
+class LaGSTrackInstances(TensorFields):
     """Per-query state of one sample's tracks and detections (all tensors share the first axis Q).
 
     Attributes:
@@ -97,30 +97,10 @@ class LaGSTrackInstances:
     future_boxes: Tensor
     future_valid: Tensor
 
-    def __post_init__(self) -> None:
-        sizes: dict[str, int] = {'3': 3, '9': BOX_DIMS}
-        for name, symbols in _SHAPES.items():
-            value = getattr(self, name)
-            if not isinstance(value, Tensor):
-                raise TypeError(f'LaGSTrackInstances.{name} must be a Tensor, got {type(value).__name__}')
-            expected = tuple(sizes.get(s, s) for s in symbols)
-            ok = value.dim() == len(symbols)
-            if ok:
-                for sym, dim in zip(symbols, value.shape):
-                    if sizes.setdefault(sym, dim) != dim:
-                        ok = False
-            if not ok:
-                known = tuple(sizes.get(s, s) for s in symbols)
-                raise ValueError(
-                    f'LaGSTrackInstances.{name} must have shape {known} (symbolic {expected}), '
-                    f'got {tuple(value.shape)}'
-                )
-        for name in _INT_FIELDS:
-            if getattr(self, name).dtype != torch.int64:
-                raise ValueError(f'LaGSTrackInstances.{name} must be int64, got {getattr(self, name).dtype}')
-        for name in _BOOL_FIELDS:
-            if getattr(self, name).dtype != torch.bool:
-                raise ValueError(f'LaGSTrackInstances.{name} must be bool, got {getattr(self, name).dtype}')
+    _SHAPES = _SHAPES
+    _FIXED_SIZES = {'3': 3, '9': BOX_DIMS}
+    _INT_FIELDS = _INT_FIELDS
+    _BOOL_FIELDS = _BOOL_FIELDS
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -190,41 +170,13 @@ class LaGSTrackInstances:
         )
 
     # ------------------------------------------------------------------ sizes
-    def __len__(self) -> int:
-        return self.query.shape[0]
-
-    @property
-    def embed_dims(self) -> int:
-        return self.query.shape[1]
-
-    @property
-    def num_classes(self) -> int:
-        return self.cls_logits.shape[1]
-
-    @property
-    def num_history(self) -> int:
-        return self.hist_query.shape[1]
-
-    @property
-    def num_future(self) -> int:
-        return self.future_motion.shape[1]
-
-    @property
-    def device(self) -> torch.device:
-        return self.query.device
-
-    def fields(self) -> dict[str, Tensor]:
-        """Field name -> tensor, in declaration order."""
-        return {name: getattr(self, name) for name in _SHAPES}
+    # (len, device, fields, replace, detach and to: TensorFields)
+    embed_dims = size_of(_SHAPES, 'C')
+    num_classes = size_of(_SHAPES, 'K')
+    num_history = size_of(_SHAPES, 'H')
+    num_future = size_of(_SHAPES, 'F')
 
     # ------------------------------------------------------------------ operations
-    def replace(self, **changes: Tensor) -> LaGSTrackInstances:
-        """A copy with some fields replaced (shapes are validated again)."""
-        unknown = set(changes) - set(_SHAPES)
-        if unknown:
-            raise KeyError(f'LaGSTrackInstances has no field(s) {sorted(unknown)}; fields: {list(_SHAPES)}')
-        return dataclasses.replace(self, **changes)
-
     def __getitem__(self, index: Tensor | slice | int | Sequence[int]) -> LaGSTrackInstances:
         """Selects queries by a (Q,) bool mask, int64 indices, a slice or an int (kept as a 1-row set)."""
         if isinstance(index, int):
@@ -253,21 +205,6 @@ class LaGSTrackInstances:
                     f'LaGSTrackInstances.cat: part {i} has (C, K, H, F) = {sizes}, part 0 has {ref}'
                 )
         return LaGSTrackInstances(**{k: torch.cat([getattr(p, k) for p in parts], 0) for k in _SHAPES})
-
-    def to(
-        self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
-    ) -> LaGSTrackInstances:
-        """Moves all fields to ``device``; casts only the floating-point fields to ``dtype``."""
-        out = {}
-        for k, v in self.fields().items():
-            out[k] = v.to(
-                device=device, dtype=dtype if (dtype is not None and v.is_floating_point()) else None
-            )
-        return LaGSTrackInstances(**out)
-
-    def detach(self) -> LaGSTrackInstances:
-        """A copy whose tensors are cut from the autograd graph (clip training, between frames)."""
-        return LaGSTrackInstances(**{k: v.detach() for k, v in self.fields().items()})
 
     def clone(self) -> LaGSTrackInstances:
         """A copy with its own storage."""

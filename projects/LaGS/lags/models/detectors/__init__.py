@@ -5,6 +5,7 @@ from .common import SINGLE_FRAME_MODULES, FrozenModulesMixin, LaGSFrameOutput
 from .lags import LaGS
 from .lags_association import LaGSAssociationTracker
 from .lags_tracking import LaGSTracking
+from .sge import SGE, SGETracking
 
 __all__ = [
     'SINGLE_FRAME_MODULES',
@@ -13,4 +14,6 @@ __all__ = [
     'LaGSAssociationTracker',
     'LaGSFrameOutput',
     'LaGSTracking',
+    'SGE',
+    'SGETracking',
 ]

@@ -124,6 +124,26 @@ class LaGS(FrozenModulesMixin, Base3DDetector):
         sample; ``tracks`` (batch 1 only): propagated track queries placed before the detection queries."""
         if tracks is not None and imgs.shape[0] != 1:
             raise ValueError(f'track queries need a batch of 1 sample, got {imgs.shape[0]}')
+        img_feats, depth, enc = self.encode_frame(imgs, samples)
+        grid2img = stack_meta(samples, 'grid2img', imgs.device)
+        img_shape = tuple(int(v) for v in imgs.shape[-2:])
+        dec = self.decoder(
+            enc.voxel_feats,
+            img_feats,
+            grid2img,
+            img_shape,
+            gauss_feats=enc.coarse_feats,
+            gauss_means=enc.coarse_means,
+            track_queries=None if tracks is None else tracks.query[None],
+            track_ref_points=None if tracks is None else tracks.ref_points[None],
+        )
+        return LaGSFrameOutput(img_feats=img_feats, depth=depth, encoder=enc, decoder=dec)
+
+    def encode_frame(
+        self, imgs: Tensor, samples: Sequence[Det3DDataSample], **encoder_inputs
+    ) -> tuple[list[Tensor], Tensor, EncoderOutput]:
+        """Image, lifting, voxel and encoder stages of one frame (B, N, 3, H, W): (FPN levels, depth,
+        encoder output); ``encoder_inputs`` go to the encoder (a streaming encoder's memory, SGE)."""
         check_grid_frame(samples, self.grid.frame)
         dev = imgs.device
         img_feats = self.extract_img_feat(imgs)
@@ -139,18 +159,8 @@ class LaGS(FrozenModulesMixin, Base3DDetector):
         volume, depth = self.view_transformer(
             img_feats[self.lss_level], img2grid=stack_meta(samples, 'img2grid', dev), **camera
         )
-        enc = self.encoder(self.voxel_backbone(volume), img_feats, grid2img, img_shape)
-        dec = self.decoder(
-            enc.voxel_feats,
-            img_feats,
-            grid2img,
-            img_shape,
-            gauss_feats=enc.coarse_feats,
-            gauss_means=enc.coarse_means,
-            track_queries=None if tracks is None else tracks.query[None],
-            track_ref_points=None if tracks is None else tracks.ref_points[None],
-        )
-        return LaGSFrameOutput(img_feats=img_feats, depth=depth, encoder=enc, decoder=dec)
+        enc = self.encoder(self.voxel_backbone(volume), img_feats, grid2img, img_shape, **encoder_inputs)
+        return img_feats, depth, enc
 
     def _forward(self, batch_inputs_dict: dict, batch_data_samples=None, **kwargs) -> dict:
         return self.forward_frame(self.frames(batch_inputs_dict), batch_data_samples).decoder

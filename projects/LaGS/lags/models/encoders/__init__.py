@@ -4,6 +4,7 @@ from .gaussian_decoding_head import GaussianDecodingHead
 from .gaussian_query_projection import GaussianQueryProjection
 from .gaussian_splatter import GaussianSplatter
 from .latent_gaussian_encoder import GaussianEncoder, LatentGaussianEncoder
+from .sge_encoder import SGEEncoder, SGEEncoderOutput
 from .voxel_aggregate_fuse import LaGSVoxelAggregateFuse
 from .voxel_to_gaussian_sampler import VoxelToGaussianSampler, voxel_centres
 from .voxel_unet_merge import VoxelUNetMerge
@@ -18,6 +19,8 @@ __all__ = [
     'Gaussians',
     'LaGSVoxelAggregateFuse',
     'LatentGaussianEncoder',
+    'SGEEncoder',
+    'SGEEncoderOutput',
     'VoxelToGaussianSampler',
     'VoxelUNetMerge',
     'voxel_centres',

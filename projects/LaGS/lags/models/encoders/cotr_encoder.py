@@ -10,6 +10,7 @@ from mmengine.model import BaseModule
 from torch import Tensor, nn
 
 from ...structures import GridSpec
+from ..layers import project_points
 from ..utils import inject_shared
 from .encoder_output import EncoderOutput
 from .voxel_to_gaussian_sampler import voxel_centres
@@ -103,9 +104,11 @@ class COTREncoder(BaseModule):
         coords = voxel_centres(flat, shape, self.grid.range).to(compact.dtype).expand(b, -1, -1)
         pos = self.pos_embed(coords)
         ref01 = self.pos_embed.normalise(coords)
+        # The voxels do not move: their image reference points are computed once for all layers.
+        ref_points, ref_valid = project_points(coords, lidar2img, img_shape)
         x = compact.flatten(2).transpose(1, 2)
         for layer in self.layers:
-            x = layer(x, pos, coords, ref01, shape, imgs, lidar2img, img_shape)
+            x = layer(x, pos, ref01, shape, imgs, ref_points, ref_valid)
         compact = x.transpose(1, 2).reshape(b, c, *shape)
         return EncoderOutput(voxel_feats=self.merge(compact, pyramid))
 

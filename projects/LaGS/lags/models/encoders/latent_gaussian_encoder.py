@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Mapping, Sequence
+from typing import ClassVar
 
 import torch
 from mmdet3d.registry import MODELS
@@ -102,6 +103,9 @@ class LatentGaussianEncoder(BaseModule):
     ``transformer``, ``{cls,reg,emb}_decoder_gauss.{s}`` -> ``heads.{i}``, ``voxel_aggregate`` /
     ``voxel_fuse`` / ``voxel_predictor`` -> ``merge``.
     """
+
+    #: The dataclass :meth:`forward` returns.
+    output_type: ClassVar[type[EncoderOutput]] = EncoderOutput
 
     def __init__(
         self,
@@ -290,80 +294,52 @@ class LatentGaussianEncoder(BaseModule):
             Gaussians, the refined per-stream queries and, with a coarse stream, its features and
             Gaussian centres for the decoder.
         """
+        self._check_levels(pyramid, img_feats)
+        queries, coords = [], []
+        for s, level in enumerate(self.stream_levels):
+            query, coord = self._fresh_queries(s, pyramid[level], generator)
+            queries.append(query)
+            coords.append(coord)
+        out, _ = self._encode(
+            queries, coords, pyramid, img_feats, lidar2img, img_shape, img_padding, self.stream_names
+        )
+        return out
+
+    # The steps of :meth:`forward`, shared with the streaming subclass (SGEEncoder), which feeds
+    # a memory stream of carried and fresh queries and decodes only some streams.
+    def _check_levels(self, pyramid: Sequence[Tensor], img_feats: Sequence[Tensor]) -> None:
+        """Raises when the pyramid or the FPN has fewer levels than the streams / ``img_levels`` read."""
         if len(pyramid) <= max(self.stream_levels):
             raise ValueError(
                 f'pyramid has {len(pyramid)} levels, streams need level {max(self.stream_levels)}'
             )
         if len(img_feats) <= max(self.img_levels):
             raise ValueError(f'img_feats has {len(img_feats)} levels, img_levels asks for {self.img_levels}')
-        imgs = [img_feats[i] for i in self.img_levels]
-        queries, coords = [], []
-        for s, level in enumerate(self.stream_levels):
-            sample = self.samplers[s](pyramid[level], generator=generator)
-            query = self.query_projs[s](sample['feats'])
-            query, coord = self._serialize(query, sample['coords'].to(query.dtype))
-            queries.append(query)
-            coords.append(coord)
-        per_layer = self._run_transformer(queries, coords, imgs, lidar2img, img_shape, img_padding)
-        queries = [q[-1] for q in per_layer]
-        per_stream = [
-            head(
-                q[self.decode_layer],
-                c,
-                feature_query=None if self.decode_layer in (-1, len(q) - 1) else q[-1],
-            )
-            for head, q, c in zip(self.heads, per_layer, coords)
-        ]
-        gaussians = Gaussians(
-            **{key: torch.cat([g[key] for g in per_stream], 1) for key in GAUSSIAN_KEYS},
-            stream_sizes=[q.shape[1] for q in queries],
-            stream_names=list(self.stream_names),
-        )
-        splat_in = gaussians.features
-        if self.splat_semantics:
-            probs = gaussians.semantic_logits.softmax(-1)
-            splat_in = torch.cat([gaussians.features, probs.to(gaussians.features.dtype)], -1)
-        occ, feat = self.splatter(
-            gaussians.means, gaussians.scales, gaussians.rotations, gaussians.opacities, splat_in
-        )
-        semantic_probs = None
-        splat_feats = feat
-        if self.splat_semantics:
-            splat_feats, semantic_probs = feat.split(
-                [self.embed_dims, feat.shape[1] - self.embed_dims], dim=1
-            )
-        voxel_feats = self.merge(splat_feats.to(pyramid[0].dtype), pyramid)
-        predict = getattr(self.merge, 'predict_semantics', None)
-        voxel_logits = predict(voxel_feats) if callable(predict) else None
-        coarse = None if self.coarse_stream is None else self.stream_names.index(self.coarse_stream)
-        coarse_feats = coarse_means = None
-        if coarse is not None:
-            use_features = self.keypoint_feats == 'features'
-            coarse_feats = per_stream[coarse]['features'] if use_features else queries[coarse]
-            coarse_means = (
-                coords[coarse] if self.keypoint_coords == 'sampled' else per_stream[coarse]['means']
-            )
-        return EncoderOutput(
-            voxel_feats=voxel_feats,
-            occupancy=occ,
-            semantic_probs=semantic_probs,
-            gaussians=gaussians,
-            queries=queries,
-            coords=coords,
-            coarse_feats=coarse_feats,
-            coarse_means=coarse_means,
-            voxel_logits=voxel_logits,
-        )
 
-    def _serialize(self, query: Tensor, coords: Tensor) -> tuple[Tensor, Tensor]:
-        """Sorts one stream's (B, P, C) queries and (B, P, 3) metric coordinates along the curve of
-        ``serialize_queries`` (cells ``floor(coords01 * 2**depth)``; ties keep the sampling order)."""
+    def _fresh_queries(
+        self, stream: int, volume: Tensor, generator: torch.Generator | None
+    ) -> tuple[Tensor, Tensor]:
+        """Samples stream ``stream``'s voxels of ``volume`` (B, C_l, X_l, Y_l, Z_l), projects them to
+        (B, P, C) queries and orders them along the curve; returns the queries and (B, P, 3) metres."""
+        sample = self.samplers[stream](volume, generator=generator)
+        query = self.query_projs[stream](sample['feats'])
+        query, coord, _ = self._serialize(query, sample['coords'].to(query.dtype))
+        return query, coord
+
+    def _curve_order(self, coords: Tensor) -> Tensor:
+        """(B, P) permutation sorting (B, P, 3) metric coordinates along the curve of
+        ``serialize_queries`` (cells ``floor(coords01 * 2**depth)``; ties keep the input order)."""
         depth, order = int(self.serialize_queries['depth']), self.serialize_queries['order']
         cells = (self.grid.normalise(coords) * (1 << depth)).long().clamp(0, (1 << depth) - 1)
         codes = serialize(cells.reshape(-1, 3), depth, order).view(cells.shape[:-1])
-        perm = torch.argsort(codes, dim=1, stable=True)
+        return torch.argsort(codes, dim=1, stable=True)
+
+    def _serialize(self, query: Tensor, coords: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Sorts one stream's (B, P, C) queries and (B, P, 3) metric coordinates along the curve;
+        returns both sorted and the (B, P) permutation (sorted index -> input index)."""
+        perm = self._curve_order(coords)
         query = query.gather(1, perm[..., None].expand(-1, -1, query.shape[-1]))
-        return query, coords.gather(1, perm[..., None].expand(-1, -1, 3))
+        return query, coords.gather(1, perm[..., None].expand(-1, -1, 3)), perm
 
     def _run_transformer(
         self, queries: list[Tensor], coords: list[Tensor], imgs, lidar2img: Tensor, img_shape, img_padding
@@ -381,6 +357,88 @@ class LatentGaussianEncoder(BaseModule):
             img_padding=img_padding,
         )
         return [list(out[n].unbind(1)) for n in names]
+
+    def _encode(
+        self,
+        queries: list[Tensor],
+        coords: list[Tensor],
+        pyramid: Sequence[Tensor],
+        img_feats: Sequence[Tensor],
+        lidar2img: Tensor,
+        img_shape: Sequence[int],
+        img_padding: Sequence[int],
+        decode: Sequence[str],
+    ) -> tuple[EncoderOutput, dict[str, dict[str, Tensor]]]:
+        """Transformer -> Gaussian heads of the ``decode`` streams (``heads[i]`` decodes ``decode[i]``)
+        -> splat -> merge, from every stream's serialized (B, P, C) queries and (B, P, 3) centres.
+
+        Returns:
+            tuple: the ``output_type`` (an :class:`EncoderOutput`; a subclass's further fields keep
+            their defaults) with the last layer's ``queries``, and per decoded stream its head's
+            outputs.
+        """
+        imgs = [img_feats[i] for i in self.img_levels]
+        per_layer = self._run_transformer(queries, coords, imgs, lidar2img, img_shape, img_padding)
+        queries = [q[-1] for q in per_layer]
+        decoded = {}
+        for head, name in zip(self.heads, decode):
+            s = self.stream_names.index(name)
+            q = per_layer[s]
+            decoded[name] = head(
+                q[self.decode_layer],
+                coords[s],
+                feature_query=None if self.decode_layer in (-1, len(q) - 1) else q[-1],
+            )
+        gaussians = Gaussians(
+            **{key: torch.cat([decoded[n][key] for n in decode], 1) for key in GAUSSIAN_KEYS},
+            stream_sizes=[queries[self.stream_names.index(n)].shape[1] for n in decode],
+            stream_names=list(decode),
+        )
+        occ, semantic_probs, voxel_feats, voxel_logits = self._splat_and_merge(gaussians, pyramid)
+        coarse_feats = coarse_means = None
+        if self.coarse_stream is not None:
+            # An undecoded coarse stream (SGE) is only allowed with keypoint_feats='query' and
+            # keypoint_coords='sampled', which read no head output.
+            c = self.stream_names.index(self.coarse_stream)
+            head_out = decoded.get(self.coarse_stream)
+            coarse_feats = head_out['features'] if self.keypoint_feats == 'features' else queries[c]
+            coarse_means = coords[c] if self.keypoint_coords == 'sampled' else head_out['means']
+        out = self.output_type(
+            voxel_feats=voxel_feats,
+            occupancy=occ,
+            semantic_probs=semantic_probs,
+            gaussians=gaussians,
+            queries=queries,
+            coords=coords,
+            coarse_feats=coarse_feats,
+            coarse_means=coarse_means,
+            voxel_logits=voxel_logits,
+        )
+        return out, decoded
+
+    def _splat_and_merge(
+        self, gaussians: Gaussians, pyramid: Sequence[Tensor]
+    ) -> tuple[Tensor, Tensor | None, Tensor, Tensor | None]:
+        """Splats the Gaussians (with their class probabilities when ``splat_semantics``) and merges
+        with the pyramid; returns occupancy (B, X, Y, Z), semantic probabilities (B, K', X, Y, Z) or
+        None, V (B, C, X, Y, Z) and the merge's voxel logits or None."""
+        splat_in = gaussians.features
+        if self.splat_semantics:
+            probs = gaussians.semantic_logits.softmax(-1)
+            splat_in = torch.cat([gaussians.features, probs.to(gaussians.features.dtype)], -1)
+        occ, feat = self.splatter(
+            gaussians.means, gaussians.scales, gaussians.rotations, gaussians.opacities, splat_in
+        )
+        semantic_probs = None
+        splat_feats = feat
+        if self.splat_semantics:
+            splat_feats, semantic_probs = feat.split(
+                [self.embed_dims, feat.shape[1] - self.embed_dims], dim=1
+            )
+        voxel_feats = self.merge(splat_feats.to(pyramid[0].dtype), pyramid)
+        predict = getattr(self.merge, 'predict_semantics', None)
+        voxel_logits = predict(voxel_feats) if callable(predict) else None
+        return occ, semantic_probs, voxel_feats, voxel_logits
 
     def loss(self, encoder_out: EncoderOutput, batch_data_samples: Sequence) -> dict[str, Tensor]:
         """Auxiliary Gaussian semantic loss and dense voxel loss (empty dict when neither is set).

@@ -2,7 +2,11 @@ from .cotr_voxel_layer import LaGSCOTRVoxelLayer
 from .hierarchical_gaussian_layer import FINE_ONLY_OPS, LAYER_OPS, LaGSHierarchicalGaussianLayer
 from .hierarchical_gaussian_transformer import LaGSHierarchicalGaussianTransformer
 from .multi_stream_serialized_attention import SMSALayer
-from .multiview_deformable_cross_attention import LaGSMultiViewDeformableCrossAttention, project_keypoints
+from .multiview_deformable_cross_attention import (
+    LaGSMultiViewDeformableCrossAttention,
+    project_keypoints,
+    project_points,
+)
 from .positional_encodings import (
     CameraRayEncoding,
     LaGSFourierPositionalEncoding,
@@ -23,16 +27,12 @@ from .post_norm_attention import LaGSPostNormAttention
 from .post_norm_ffn import LaGSPostNormFFN
 from .query_mlp import LaGSQueryMLP
 from .sliding_window_self_attention import LaGSSlidingWindowSelfAttention
-from .spatial_cross_attention import LaGSSpatialCrossAttention, flatten_levels, project_to_cameras
 
 __all__ = [
     'LaGSCOTRVoxelLayer',
     'LaGSFourierPositionalEncoding',
-    'LaGSSpatialCrossAttention',
     'SMSALayer',
-    'flatten_levels',
     'fourier_features',
-    'project_to_cameras',
     'FINE_ONLY_OPS',
     'LAYER_OPS',
     'LaGSHierarchicalGaussianLayer',
@@ -40,6 +40,7 @@ __all__ = [
     'LaGSKeypointSineEncoding',
     'LaGSMultiViewDeformableCrossAttention',
     'project_keypoints',
+    'project_points',
     'LaGSMultiViewSineEncoding',
     'image_padding_mask',
     'LaGSPerspectiveRayEncoding',

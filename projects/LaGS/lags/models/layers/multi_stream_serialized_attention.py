@@ -7,15 +7,15 @@ from collections.abc import Sequence
 
 import torch
 from mmdet3d.registry import MODELS
-from mmengine.model import BaseModule
 from torch import Tensor, nn
 
 from ...ops.serialize import serialize
 from ...ops.window_attention import sliding_window_attention
+from .post_norm_residual import PostNormResidual
 
 
 @MODELS.register_module()
-class SMSALayer(BaseModule):
+class SMSALayer(PostNormResidual):
     """All streams' tokens, concatenated in stream order, sorted along a space-filling curve,
     window-attended, restored and split.
 
@@ -56,13 +56,10 @@ class SMSALayer(BaseModule):
         dropout: float = 0.1,
         init_cfg=None,
     ) -> None:
-        super().__init__(init_cfg=init_cfg)
-        if embed_dims % num_heads:
-            raise ValueError(f'SMSALayer: embed_dims {embed_dims} % num_heads {num_heads} != 0')
+        super().__init__(embed_dims, dropout, num_heads, init_cfg=init_cfg)
         self.stream_names = tuple(str(s) for s in stream_names)
         if len(set(self.stream_names)) != len(self.stream_names) or not self.stream_names:
             raise ValueError(f'SMSALayer: stream_names must be unique and non-empty, got {stream_names}')
-        self.num_heads = num_heads
         self.window = window
         self.coord_range = tuple(float(v) for v in coord_range)
         # float32 like the released model's buffer (the quantisation sees the rounded bounds).
@@ -82,8 +79,6 @@ class SMSALayer(BaseModule):
             per_stream(),
             per_stream(),
         )
-        self.drop = nn.Dropout(dropout)
-        self.norm = nn.LayerNorm(embed_dims)
 
     def serialization_codes(self, coords: Tensor) -> Tensor:
         """(B, L, 3) coordinates -> (B, L) int64 curve codes."""
@@ -93,10 +88,6 @@ class SMSALayer(BaseModule):
         cells = (unit * ((1 << self.serialize_depth) - 1)).long()
         codes = serialize(cells.reshape(-1, 3), self.serialize_depth, self.serialize_order)
         return codes.view(coords.shape[:-1])
-
-    def _heads(self, x: Tensor) -> Tensor:
-        bsz, length, dims = x.shape
-        return x.view(bsz, length, self.num_heads, dims // self.num_heads).transpose(1, 2)
 
     def forward(
         self, queries: Sequence[Tensor], query_pos: Sequence[Tensor | None], coords: Sequence[Tensor]
@@ -120,10 +111,12 @@ class SMSALayer(BaseModule):
         order = torch.argsort(self.serialization_codes(torch.cat(list(coords), 1)), dim=1, stable=True)
         gather = order[..., None].expand(-1, -1, q.shape[-1])
         q, k, v = (t.gather(1, gather) for t in (q, k, v))
-        out = sliding_window_attention(self._heads(q), self._heads(k), self._heads(v), self.window)
+        out = sliding_window_attention(
+            self.split_heads(q), self.split_heads(k), self.split_heads(v), self.window
+        )
         out = out.transpose(1, 2).reshape(q.shape)
         out = torch.empty_like(out).scatter_(1, gather, out)  # back to the concatenation order
         results = []
         for name, y, part in zip(self.stream_names, embedded, out.split([y.shape[1] for y in embedded], 1)):
-            results.append(self.norm(y + self.drop(self.out_proj[name](part))))
+            results.append(self.residual(y, self.out_proj[name](part)))
         return results

@@ -7,10 +7,38 @@ from collections.abc import Sequence
 
 import torch
 from mmdet3d.registry import MODELS
-from mmengine.model import BaseModule
 from torch import Tensor, nn
 
 from ...ops.msda import multi_scale_deformable_attn
+from .post_norm_residual import PostNormResidual
+
+
+def project_points(
+    points: Tensor, ego2img: Tensor, img_hw: Sequence[int], min_depth: float = 1e-5
+) -> tuple[Tensor, Tensor]:
+    """Image reference points of metric 3D points.
+
+    Args:
+        points: (B, P, 3) ego metres.
+        ego2img: (B, N, 4, 4) ego metres -> pixels ``(u d, v d, d, 1)``; the projection runs in its dtype.
+        img_hw: (H, W) image pixels.
+        min_depth: depths at or below are behind the camera.
+
+    Returns:
+        ref: (B, N, P, 2) ``(u / W, v / H) * 2 - 1`` (grid-sample space, [-1, 1] inside the image) in
+        ``points``' dtype;
+        valid: (B, N, P) bool, in front of the camera and strictly inside the image.
+    """
+    if ego2img.dim() != 4 or ego2img.shape[-2:] != (4, 4):
+        raise ValueError(f'ego2img must be (B, N, 4, 4), got {tuple(ego2img.shape)}')
+    pts = torch.cat((points, torch.ones_like(points[..., :1])), -1).to(ego2img.dtype)
+    cam = torch.einsum('bnij,bpj->bnpi', ego2img, pts)
+    depth = cam[..., 2]
+    img_h, img_w = (float(v) for v in img_hw)
+    uv = cam[..., :2] / depth.clamp(min=min_depth)[..., None]
+    ref = uv / uv.new_tensor((img_w, img_h)) * 2 - 1
+    valid = (depth > min_depth) & (ref.abs() < 1).all(-1)
+    return ref.to(points.dtype), valid
 
 
 def project_keypoints(
@@ -20,35 +48,24 @@ def project_keypoints(
     point_range: Sequence[float] | Tensor,
     min_depth: float = 1e-5,
 ) -> tuple[Tensor, Tensor]:
-    """Image reference points of normalised 3D keypoints.
+    """Image reference points of normalised 3D keypoints: :func:`project_points` of their metres.
 
     Args:
         coords01: (B, P, 3) keypoints (x, y, z) in [0, 1] of ``point_range``.
-        ego2img: (B, N, 4, 4) ego metres -> pixels ``(u d, v d, d, 1)``.
-        img_hw: (H, W) image pixels.
+        ego2img, img_hw, min_depth: as :func:`project_points`.
         point_range: (x_min, y_min, z_min, x_max, y_max, z_max) metres (a tensor keeps its values,
             e.g. float32-rounded ones, and is used in the coordinates' dtype).
-        min_depth: depths at or below are behind the camera.
 
     Returns:
-        ref: (B, N, P, 2) ``(u / W, v / H) * 2 - 1`` (grid-sample space, [-1, 1] inside the image);
-        valid: (B, N, P) bool, in front of the camera and strictly inside the image.
+        ref (B, N, P, 2) in [-1, 1] and valid (B, N, P) bool, as :func:`project_points`.
     """
     box = torch.as_tensor(point_range).to(coords01)
     lo, hi = box[:3], box[3:]
-    pts = coords01 * (hi - lo) + lo
-    pts = torch.cat((pts, torch.ones_like(pts[..., :1])), -1).to(ego2img.dtype)
-    cam = torch.einsum('bnij,bpj->bnpi', ego2img, pts)
-    depth = cam[..., 2]
-    img_h, img_w = (float(v) for v in img_hw)
-    uv = cam[..., :2] / depth.clamp(min=min_depth)[..., None]
-    ref = uv / uv.new_tensor((img_w, img_h)) * 2 - 1
-    valid = (depth > min_depth) & (ref.abs() < 1).all(-1)
-    return ref.to(coords01.dtype), valid
+    return project_points(coords01 * (hi - lo) + lo, ego2img, img_hw, min_depth)
 
 
 @MODELS.register_module()
-class LaGSMultiViewDeformableCrossAttention(BaseModule):
+class LaGSMultiViewDeformableCrossAttention(PostNormResidual):
     """Per camera, every query samples ``num_points`` offsets around its reference point on each image
     level; the cameras that see the query are averaged, then ``output_proj`` and a post-norm residual.
 
@@ -77,21 +94,13 @@ class LaGSMultiViewDeformableCrossAttention(BaseModule):
         dropout: float = 0.1,
         init_cfg=None,
     ) -> None:
-        super().__init__(init_cfg=init_cfg)
-        if embed_dims % num_heads:
-            raise ValueError(
-                f'LaGSMultiViewDeformableCrossAttention: embed_dims {embed_dims} % num_heads {num_heads} != 0'
-            )
-        self.embed_dims = embed_dims
-        self.num_heads = num_heads
+        super().__init__(embed_dims, dropout, num_heads, init_cfg=init_cfg)
         self.num_levels = num_levels
         self.num_points = num_points
         self.sampling_offsets = nn.Linear(embed_dims, num_heads * num_levels * num_points * 2)
         self.attention_weights = nn.Linear(embed_dims, num_heads * num_levels * num_points)
         self.value_proj = nn.Conv2d(embed_dims, embed_dims, 1)
         self.output_proj = nn.Linear(embed_dims, embed_dims)
-        self.drop = nn.Dropout(dropout)
-        self.norm = nn.LayerNorm(embed_dims)
 
     def forward(
         self,
@@ -152,4 +161,4 @@ class LaGSMultiViewDeformableCrossAttention(BaseModule):
         valid = ref_valid.to(query.dtype)
         sampled = (sampled.view(bsz, cams, num_query, dims) * valid[..., None]).sum(1)
         sampled = sampled / valid.sum(1).clamp(min=1)[..., None]
-        return self.norm(query + self.drop(self.output_proj(sampled)))
+        return self.residual(query, self.output_proj(sampled))

@@ -373,7 +373,7 @@ class LaGSMultiViewSineEncoding(_KeyedMLP, BaseModule):
     Args:
         embed_dims (int): C.
         num_feats (int): features per axis (even).
-        hidden_dims (int): width of the MLP.
+        hidden_dims (int, optional): width of the MLP (None: ``4 * embed_dims``).
         temperature (float): frequency base.
         normalize (bool): normalise the counts to (0, scale].
         scale (float): range of the normalised counts.
@@ -384,7 +384,7 @@ class LaGSMultiViewSineEncoding(_KeyedMLP, BaseModule):
         self,
         embed_dims: int = 256,
         num_feats: int = 128,
-        hidden_dims: int = 1024,
+        hidden_dims: int | None = None,
         temperature: float = 10000.0,
         normalize: bool = True,
         scale: float = 2 * math.pi,
@@ -400,6 +400,7 @@ class LaGSMultiViewSineEncoding(_KeyedMLP, BaseModule):
         self.normalize = normalize
         self.scale = scale
         self.eps = eps
+        hidden_dims = 4 * embed_dims if hidden_dims is None else hidden_dims
         self.add_module(self.mlp_key, conv_mlp(3 * num_feats, hidden_dims, embed_dims))
 
     def sine_features(self, padding_mask: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
@@ -424,38 +425,11 @@ class LaGSMultiViewSineEncoding(_KeyedMLP, BaseModule):
 
 @MODELS.register_module()
 class LaGSMultiViewSineEmbedding(LaGSMultiViewSineEncoding):
-    """:class:`LaGSMultiViewSineEncoding` as the tracking head holds it: the MLP is
-    ``num_feats * 3 -> 4 C -> C`` and stored as ``encoder.{0,2}``; the counts are always normalised.
-
-    Args:
-        embed_dims: output channels C.
-        num_feats: encoding channels per axis (even; released: 128).
-        temperature: wavelength base.
-        scale: range of the normalised index (2 pi).
-        eps: added to the per-axis totals.
+    """:class:`LaGSMultiViewSineEncoding` as the tracking head holds it: the MLP (``num_feats * 3 ->
+    4 C -> C`` by default) is stored as ``encoder.{0,2}``. Arguments as :class:`LaGSMultiViewSineEncoding`.
     """
 
     mlp_key = 'encoder'
-
-    def __init__(
-        self,
-        embed_dims: int = 256,
-        num_feats: int = 128,
-        temperature: float = 10000.0,
-        scale: float = 2 * math.pi,
-        eps: float = 1e-6,
-        init_cfg: dict | None = None,
-    ) -> None:
-        super().__init__(
-            embed_dims=embed_dims,
-            num_feats=num_feats,
-            hidden_dims=4 * embed_dims,
-            temperature=temperature,
-            normalize=True,
-            scale=scale,
-            eps=eps,
-            init_cfg=init_cfg,
-        )
 
 
 class CameraRayEncoding(_KeyedMLP, BaseModule):
@@ -615,28 +589,9 @@ class LaGSPETRPositionEmbedding3D(CameraRayEncoding):
             init_cfg=init_cfg,
         )
 
-    def lift(
-        self,
-        feat_hw: tuple[int, int],
-        lidar2img: Tensor,
-        img_shape: tuple[int, int],
-        img2lidar: Tensor | None = None,
-    ) -> Tensor:
-        """Frustum points of every feature pixel, in metres of the ego/LiDAR frame.
-
-        Args:
-            feat_hw: (H, W) of the feature map.
-            lidar2img: (B, N, 4, 4) maps homogeneous ego points to (u*d, v*d, d, 1) image pixels.
-            img_shape: (H_img, W_img) padded image size in pixels that the feature map covers.
-            img2lidar: optional (B, N, 4, 4) inverse of ``lidar2img`` (computed when not given).
-
-        Returns:
-            (B, N, H, W, D, 3) points (float32, or float64 for float64 matrices).
-        """
-        return self.points(self._img2lidar(lidar2img, img2lidar), feat_hw, img_shape)
-
     @staticmethod
     def _img2lidar(lidar2img: Tensor, img2lidar: Tensor | None) -> Tensor:
+        """The inverse camera matrix in at least float32 (computed when not given)."""
         dtype = torch.promote_types(lidar2img.dtype, torch.float32)
         if img2lidar is None:
             img2lidar = torch.linalg.inv(lidar2img.to(dtype))
@@ -649,7 +604,14 @@ class LaGSPETRPositionEmbedding3D(CameraRayEncoding):
         img_shape: tuple[int, int],
         img2lidar: Tensor | None = None,
     ) -> Tensor:
-        """Embeds the frustum of every feature pixel (arguments as :meth:`lift`, with the matrices of
-        the augmented images) -> (B, N, C, H, W) position embedding."""
+        """Embeds the frustum of every feature pixel -> (B, N, C, H, W) position embedding.
+
+        Args:
+            feat_hw: (H, W) of the feature map.
+            lidar2img: (B, N, 4, 4) of the augmented images: homogeneous ego points -> (u*d, v*d, d, 1)
+                image pixels.
+            img_shape: (H_img, W_img) padded image size in pixels that the feature map covers.
+            img2lidar: optional (B, N, 4, 4) inverse of ``lidar2img`` (computed when not given).
+        """
         self.check_matrix('lidar2img', lidar2img)
         return self.embed(self._img2lidar(lidar2img, img2lidar), feat_hw, img_shape)

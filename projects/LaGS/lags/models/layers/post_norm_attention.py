@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from mmdet3d.registry import MODELS
-from mmengine.model import BaseModule
 from torch import Tensor, nn
+
+from .post_norm_residual import PostNormResidual
 
 
 @MODELS.register_module()
-class LaGSPostNormAttention(BaseModule):
+class LaGSPostNormAttention(PostNormResidual):
     """``norm(query + dropout(MHA(query + query_pos, key + key_pos, key)))``.
 
     Self-attention when ``key`` is None (keys and values are the queries). The attention is
@@ -29,10 +30,8 @@ class LaGSPostNormAttention(BaseModule):
         attn_drop: float = 0.0,
         init_cfg=None,
     ) -> None:
-        super().__init__(init_cfg=init_cfg)
+        super().__init__(embed_dims, dropout, num_heads, init_cfg=init_cfg)
         self.attn = nn.MultiheadAttention(embed_dims, num_heads, dropout=attn_drop, batch_first=True)
-        self.drop = nn.Dropout(dropout)
-        self.norm = nn.LayerNorm(embed_dims)
 
     def forward(
         self,
@@ -50,4 +49,4 @@ class LaGSPostNormAttention(BaseModule):
         else:
             k, value = (key if key_pos is None else key + key_pos), key
         out = self.attn(q, k, value, key_padding_mask=key_padding_mask, need_weights=False)[0]
-        return self.norm(query + self.drop(out))
+        return self.residual(query, out)

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from mmdet3d.registry import MODELS
-from mmengine.model import BaseModule
 from torch import Tensor, nn
+
+from .post_norm_residual import PostNormResidual
 
 
 @MODELS.register_module()
-class LaGSPostNormFFN(BaseModule):
+class LaGSPostNormFFN(PostNormResidual):
     """``norm(x + dropout(fc_out(dropout(relu(fc_in(x))))))``, x (..., C) -> (..., C).
 
     Args:
@@ -20,12 +21,10 @@ class LaGSPostNormFFN(BaseModule):
     def __init__(
         self, embed_dims: int = 256, hidden_dims: int = 512, dropout: float = 0.1, init_cfg=None
     ) -> None:
-        super().__init__(init_cfg=init_cfg)
+        super().__init__(embed_dims, dropout, init_cfg=init_cfg)
         self.fc_in = nn.Linear(embed_dims, hidden_dims)
         self.act = nn.ReLU(inplace=True)
         self.fc_out = nn.Linear(hidden_dims, embed_dims)
-        self.drop = nn.Dropout(dropout)
-        self.norm = nn.LayerNorm(embed_dims)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.norm(x + self.drop(self.fc_out(self.drop(self.act(self.fc_in(x))))))
+        return self.residual(x, self.fc_out(self.drop(self.act(self.fc_in(x)))))

@@ -4,14 +4,14 @@ released encoder's fine-stream self-attention)."""
 from __future__ import annotations
 
 from mmdet3d.registry import MODELS
-from mmengine.model import BaseModule
 from torch import Tensor, nn
 
 from ...ops.window_attention import sliding_window_attention
+from .post_norm_residual import PostNormResidual
 
 
 @MODELS.register_module()
-class LaGSSlidingWindowSelfAttention(BaseModule):
+class LaGSSlidingWindowSelfAttention(PostNormResidual):
     """Token i attends to the tokens j with ``|i - j| <= window // 2`` of the given order.
 
     ``q, k = proj(x + pos)``, ``v = proj(x)``, scaled dot product per head, ``out_proj``, then
@@ -33,32 +33,21 @@ class LaGSSlidingWindowSelfAttention(BaseModule):
         dropout: float = 0.1,
         init_cfg=None,
     ) -> None:
-        super().__init__(init_cfg=init_cfg)
-        if embed_dims % num_heads:
-            raise ValueError(
-                f'LaGSSlidingWindowSelfAttention: embed_dims {embed_dims} % num_heads {num_heads} != 0'
-            )
-        self.num_heads = num_heads
+        super().__init__(embed_dims, dropout, num_heads, init_cfg=init_cfg)
         self.window = window
         self.q_proj = nn.Linear(embed_dims, embed_dims)
         self.k_proj = nn.Linear(embed_dims, embed_dims)
         self.v_proj = nn.Linear(embed_dims, embed_dims)
         self.out_proj = nn.Linear(embed_dims, embed_dims)
-        self.drop = nn.Dropout(dropout)
-        self.norm = nn.LayerNorm(embed_dims)
-
-    def _heads(self, x: Tensor) -> Tensor:
-        bsz, length, dims = x.shape
-        return x.view(bsz, length, self.num_heads, dims // self.num_heads).transpose(1, 2)
 
     def forward(self, query: Tensor, query_pos: Tensor | None = None) -> Tensor:
         """query (B, L, C), query_pos (B, L, C) | None -> (B, L, C)."""
         with_pos = query if query_pos is None else query + query_pos
         out = sliding_window_attention(
-            self._heads(self.q_proj(with_pos)),
-            self._heads(self.k_proj(with_pos)),
-            self._heads(self.v_proj(query)),
+            self.split_heads(self.q_proj(with_pos)),
+            self.split_heads(self.k_proj(with_pos)),
+            self.split_heads(self.v_proj(query)),
             self.window,
         )
         out = out.transpose(1, 2).reshape(query.shape)
-        return self.norm(query + self.drop(self.out_proj(out)))
+        return self.residual(query, self.out_proj(out))

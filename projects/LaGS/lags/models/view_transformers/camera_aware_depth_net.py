@@ -152,10 +152,11 @@ class CameraAwareDepthNet(BaseModule):
     The view transformer passes the camera vector because of ``needs_camera_params = True``.
 
     Args:
-        in_channels: channels of the neck feature map (256).
+        in_channels: channels of the neck feature map (paper 256).
+        num_bins: depth bins (paper 92). Both have no default: :class:`LSSViewTransformer` injects
+            its own, so the head and the lifting cannot disagree.
         mid_channels: hidden width (256).
         context_channels: channels of the context features (256).
-        num_bins: depth bins (92).
         num_blocks: residual blocks of the depth branch (3).
         num_camera_params: length of the camera vector (17).
         with_aspp: use the ASPP after the residual blocks (True).
@@ -169,10 +170,10 @@ class CameraAwareDepthNet(BaseModule):
 
     def __init__(
         self,
-        in_channels: int = 256,
+        in_channels: int,
+        num_bins: int,
         mid_channels: int = 256,
         context_channels: int = 256,
-        num_bins: int = 92,
         num_blocks: int = 3,
         num_camera_params: int = NUM_CAMERA_PARAMS,
         with_aspp: bool = True,

@@ -297,9 +297,7 @@ class LSSViewTransformer(BaseModule):
     def build_plan(self, feat_size: tuple[int, int], **geometry: Tensor | None) -> LSSPoolingPlan:
         """Pooling indices for one batch of cameras; ``geometry`` as in :meth:`image_to_grid`."""
         points = self.get_geometry(feat_size, **geometry)
-        return build_pooling_plan(
-            points, self.grid.min, self.grid.voxel_size, self.grid.shape, rounding=self.voxel_rounding
-        )
+        return build_pooling_plan(points, self.grid, rounding=self.voxel_rounding)
 
     def lift(self, depth: Tensor, context: Tensor, plan: LSSPoolingPlan) -> Tensor:
         """``depth (B, N, D, h, w)``, ``context (B, N, C, h, w)`` -> volume ``(B, C, X, Y, Z)``
@@ -319,27 +317,23 @@ class LSSViewTransformer(BaseModule):
         self,
         img_feats: Tensor,
         *,
-        img2grid: Tensor | None = None,
-        cam2img: Tensor | None = None,
-        img_aug_matrix: Tensor | None = None,
         cam2grid: Tensor | None = None,
-        lidar2cam: Tensor | None = None,
-        cam2ego: Tensor | None = None,
-        frame_aug_matrix: Tensor | None = None,
         plan: LSSPoolingPlan | None = None,
+        **geometry: Tensor | None,
     ) -> tuple[Tensor, Tensor]:
         """Lift multi-view image features to the voxel grid.
 
         Args:
             img_feats: ``(B, N, C_in, h, w)`` neck features at stride ``downsample``.
-            img2grid: ``(B, N, 4, 4)`` augmented ``[u d, v d, d, 1]`` -> grid frame (the pipeline's
-                ``img2grid``, float64 rounded to float32 once); or give ``lidar2cam`` / ``cam2ego``.
-            cam2img: ``(B, N, 3, 3)`` / ``(B, N, 4, 4)`` intrinsics of the original images.
-            img_aug_matrix: ``(B, N, 4, 4)`` original -> augmented pixels, or ``None``.
             cam2grid: ``(B, N, 4, 4)`` static calibrated camera -> grid frame (camera-aware heads).
-            lidar2cam / cam2ego: ``(B, N, 4, 4)``, whichever ``frame`` needs when ``img2grid`` is absent.
-            frame_aug_matrix: ``(B, 4, 4)`` grid frame -> augmented grid frame, or ``None``.
             plan: precomputed pooling indices for this geometry (skips :meth:`build_plan`).
+            **geometry: the camera matrices of :meth:`image_to_grid`: ``img2grid`` ``(B, N, 4, 4)``
+                augmented ``[u d, v d, d, 1]`` -> grid frame (the pipeline's ``img2grid``, float64
+                rounded to float32 once), or ``cam2img`` ``(B, N, 3, 3)`` / ``(B, N, 4, 4)`` intrinsics
+                of the original images with ``img_aug_matrix`` ``(B, N, 4, 4)`` original -> augmented
+                pixels (or ``None``) and ``lidar2cam`` / ``cam2ego`` ``(B, N, 4, 4)``, whichever
+                ``frame`` needs; ``frame_aug_matrix`` ``(B, 4, 4)`` grid frame -> augmented grid frame,
+                or ``None``. A camera-aware depth head also reads ``cam2img`` and ``img_aug_matrix``.
 
         Returns:
             ``volume``: ``(B, C, X, Y, Z)`` lifted features (C = context channels), float32;
@@ -350,20 +344,12 @@ class LSSViewTransformer(BaseModule):
                 f'LSSViewTransformer expects img_feats (B, N, C, h, w), got {tuple(img_feats.shape)}'
             )
         if self.needs_camera_params:
-            camera = self.camera_params(cam2img, img_aug_matrix, cam2grid)
+            camera = self.camera_params(geometry.get('cam2img'), geometry.get('img_aug_matrix'), cam2grid)
             depth, context = self.depth_head(img_feats, camera.to(img_feats.device))
         else:
             depth, context = self.depth_head(img_feats)
         if plan is None:
-            plan = self.build_plan(
-                tuple(img_feats.shape[-2:]),
-                img2grid=img2grid,
-                cam2img=cam2img,
-                img_aug_matrix=img_aug_matrix,
-                lidar2cam=lidar2cam,
-                cam2ego=cam2ego,
-                frame_aug_matrix=frame_aug_matrix,
-            )
+            plan = self.build_plan(tuple(img_feats.shape[-2:]), **geometry)
         return self.lift(depth, context, plan), depth
 
     def loss(self, depth: Tensor, batch_data_samples: Sequence[Det3DDataSample]) -> dict[str, Tensor]:

@@ -30,6 +30,8 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from ...structures import GridSpec
+
 
 @dataclass(frozen=True)
 class LSSPoolingPlan:
@@ -100,21 +102,13 @@ def voxel_coords(
     return coords, inside
 
 
-def build_pooling_plan(
-    points: Tensor,
-    grid_min: tuple[float, float, float],
-    voxel_size: tuple[float, float, float],
-    grid_shape: tuple[int, int, int],
-    rounding: str = 'trunc',
-) -> LSSPoolingPlan:
+def build_pooling_plan(points: Tensor, grid: GridSpec, rounding: str = 'trunc') -> LSSPoolingPlan:
     """Voxel of every pseudo point inside the grid.
 
     Args:
         points: ``(B, N, D, h, w, 3)`` positions in metres of the grid frame (float32 from
             :func:`lss_frustum_points`; see :func:`voxel_coords` for the arithmetic).
-        grid_min: grid corner in metres.
-        voxel_size: voxel edge lengths in metres.
-        grid_shape: ``(X, Y, Z)`` voxel counts.
+        grid: the voxel grid (its corner ``min``, ``voxel_size`` and ``shape``).
         rounding: ``'trunc'`` (the release) or ``'floor'`` (see ``VOXEL_ROUNDINGS``).
 
     Returns:
@@ -123,7 +117,8 @@ def build_pooling_plan(
     if points.dim() != 6 or points.shape[-1] != 3:
         raise ValueError(f'points must have shape (B, N, D, h, w, 3), got {tuple(points.shape)}')
     bsz, ncam, nbin, h, w, _ = points.shape
-    coords, inside = voxel_coords(points.reshape(-1, 3), grid_min, voxel_size, grid_shape, rounding)
+    grid_shape = grid.shape
+    coords, inside = voxel_coords(points.reshape(-1, 3), grid.min, grid.voxel_size, grid_shape, rounding)
     point_index = inside.nonzero(as_tuple=True)[0]
     coords = coords[point_index]
     batch = point_index // (ncam * nbin * h * w)

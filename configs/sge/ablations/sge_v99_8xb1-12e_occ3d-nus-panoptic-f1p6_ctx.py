@@ -1,0 +1,6 @@
+# SGE ablation (the release's ablation ctx/nuscenes-f1p6): 6 no-grad warm-up frames + 1 supervised
+# frame per training clip (f1p7: 7).
+_base_ = ['../sge_v99_8xb1-12e_occ3d-nus-panoptic-f1p7.py']
+
+model = dict(warmup_frames=6)
+train_dataloader = dict(dataset=dict(num_frames=7))

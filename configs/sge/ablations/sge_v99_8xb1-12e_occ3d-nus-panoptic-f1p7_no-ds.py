@@ -1,0 +1,4 @@
+# SGE ablation (the release's ablation nuscenes-f1p7-no_ds): no depth-rendering supervision.
+_base_ = ['../sge_v99_8xb1-12e_occ3d-nus-panoptic-f1p7.py']
+
+model = dict(encoder=dict(loss_gaussian_depth=None))

@@ -1,0 +1,12 @@
+# SGE, ResNet-50, Occ3D-nuScenes, stage f3p5 (the release's sge/nuscenes-r50-f3p5): 8-frame clips of 5 no-grad
+# warm-up frames + 3 supervised tracking frames, tracking by attention + the PF-Track refiner,
+# initialised from the f1p7 checkpoint (its EMA weights); per-frame backward, gradients clipped at 35.
+_base_ = [
+    './sge_r50_8xb1-12e_occ3d-nus-panoptic-f1p7.py',
+    '../_base_/models/sge_tracking.py',
+]
+
+load_from = 'work_dirs/sge_r50_8xb1-12e_occ3d-nus-panoptic-f1p7/epoch_12.pth'
+# The refiner and the learned instance query features start fresh.
+load_from_partial = dict(allow_missing={{_base_.sge_stage2_new_modules}})
+model = {{_base_.sge_stage2_model}}
