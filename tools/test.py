@@ -4,8 +4,11 @@ Tracking inference is sequential: the test dataloader of every config keeps each
 and in order on one rank, also under ``--launcher pytorch``.
 
 The checkpoint must fit the model exactly (keys and shapes; the config's ``load_from_partial``
-is for initialising training and is ignored here): scoring a model with untrained parts gives
-wrong numbers. ``--allow-partial-load`` scores it anyway, logging what did not fit.
+is for initialising training: its ``allow_missing`` / ``allow_all`` are ignored here, since scoring a
+model with untrained parts gives wrong numbers). Only its ``allow_unexpected`` is kept: checkpoint
+keys of modules the model does not have (e.g. the refiner of a stage-2 checkpoint scored by the
+Per-Frame config) leave nothing untrained. ``--allow-partial-load`` scores any checkpoint anyway,
+logging what did not fit.
 """
 
 from __future__ import annotations
@@ -43,7 +46,10 @@ def main(argv: list[str] | None = None) -> None:
     resolve_work_dir(cfg, args)
     cfg.load_from = args.checkpoint
     if not args.allow_partial_load:
+        unexpected = tuple((cfg.get('load_from_partial') or {}).get('allow_unexpected', ()))
         cfg.load_from_partial = dict(allow_missing=(), allow_all=False)
+        if unexpected:
+            cfg.load_from_partial['allow_unexpected'] = unexpected
     runner = build_runner(cfg)
     with exit_on_user_errors():
         metrics = runner.test()

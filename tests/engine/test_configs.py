@@ -41,6 +41,16 @@ SHIPPED = (
     'lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py',
     'lags/lags-smoke_r18_1xb1-2e_synthetic-stage2.py',
     'lags/lags-smoke_r18_1xb1-2e_synthetic-perframe.py',
+    # SGE, the streaming successor (docs/sge.md; tests/parity/test_sge_checkpoint.py names them)
+    *(
+        f'sge/sge_{bb}_8xb1-12e_occ3d-{ds}-panoptic-{st}.py'
+        for bb in ('v99', 'r50')
+        for ds in ('nus', 'waymo')
+        for st in ('f1p7', 'f3p5')
+    ),
+    # its CPU smoke model (tests/integration/test_sge_smoke_training.py trains both)
+    'sge/sge-smoke_r18_1xb1-2e_synthetic-f1p7.py',
+    'sge/sge-smoke_r18_1xb1-2e_synthetic-f3p5.py',
 )
 
 
@@ -228,6 +238,10 @@ def _bases(path: str) -> list[str]:
     return []
 
 
+#: Names of the full stage-1 configs (LaGS ``*-stage1.py``, SGE ``*-f1p7.py``).
+STAGE1_SUFFIXES = ('stage1.py', '-f1p7.py')
+
+
 def _stage1_ancestor(path: str) -> str | None:
     """The nearest full stage-1 config ``path`` inherits from (breadth first over ``_base_``)."""
     todo, seen = list(_bases(path)), set()
@@ -236,7 +250,7 @@ def _stage1_ancestor(path: str) -> str | None:
         if base in seen:
             continue
         seen.add(base)
-        if base.endswith('stage1.py') and '_base_' not in _rel(base).split(osp.sep):
+        if base.endswith(STAGE1_SUFFIXES) and '_base_' not in _rel(base).split(osp.sep):
             return base
         todo.extend(_bases(base))
     return None
@@ -278,6 +292,8 @@ def test_stage2_loads_its_own_stage1_checkpoint(path):
     # load_from_partial lets start fresh), and images are normalised alike.
     for key, value in s1.model.items():
         if key == 'type':  # a video model (LaGSTracking, LaGSAssociationTracker) subclasses LaGS
+            continue
+        if key == 'warmup_frames':  # SGE's warm-up length per stage (f1p7 7, f3p5 5) holds no weight
             continue
         if key == 'data_preprocessor':
             value = {k: v for k, v in value.items() if k != 'type'}
