@@ -13,4 +13,7 @@ model = dict(
     type='LaGSAssociationTracker',
     decoder={{_base_.lags_stage2_model.decoder}},
     tracker=dict(type='LaGSPerFrameAssociator'),
+    # An instance is kept where its score passes the tracker's birth threshold, the score a LaGS
+    # track must pass to be born: the two then differ only in the association.
+    panoptic_fusion_head=dict(score_thr={{_base_.lags_tracker.birth_score_thr}}),
 )

@@ -18,7 +18,8 @@ model = dict(
     tracker={{_base_.lags_tracker}},
     # the released ST-Refiner (lags_refiner's depths, heads and FFN) at the smoke widths; grid, width,
     # classes and box range come from the model
-    refiner=dict(type='PFTrackRefiner', num_heads=4, ffn_dims=128),
+    # residual_cls: the short CPU stage 2 starts the refiner as the identity on the decoder's scores
+    refiner=dict(type='PFTrackRefiner', num_heads=4, ffn_dims=128, residual_cls=True),
     refiner_loss={{_base_.lags_released_refiner_loss}},
 )
 train_dataloader = dict(dataset={{_base_.clip_train_dataset}})

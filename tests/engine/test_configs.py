@@ -295,6 +295,8 @@ def test_stage2_loads_its_own_stage1_checkpoint(path):
             continue
         if key == 'warmup_frames':  # SGE's warm-up length per stage (f1p7 7, f3p5 5) holds no weight
             continue
+        if key == 'panoptic_fusion_head':  # the merge holds no weight (Per-Frame: its own score_thr)
+            continue
         if key == 'data_preprocessor':
             value = {k: v for k, v in value.items() if k != 'type'}
             got = {k: v for k, v in cfg.model[key].items() if k != 'type'}
@@ -326,9 +328,13 @@ def test_per_frame_is_its_stage2_model_without_the_tracking_parts(path):
     assert cfg.model.tracker == dict(type='LaGSPerFrameAssociator')
     # frames instead of clips: the preprocessor's type only
     assert {**cfg.model.data_preprocessor, 'type': 0} == {**s2.model.data_preprocessor, 'type': 0}
-    tracking = {'type', 'tracker', 'refiner', 'refiner_loss', 'data_preprocessor'}
+    tracking = {'type', 'tracker', 'refiner', 'refiner_loss', 'data_preprocessor', 'panoptic_fusion_head'}
     for key in (set(cfg.model) | set(s2.model)) - tracking:
         assert cfg.model.get(key) == s2.model.get(key), f'{_rel(path)}: model.{key} differs from stage 2'
+    # the merge keeps an instance where a LaGS track would be born, and is otherwise the same
+    fusion = dict(cfg.model.panoptic_fusion_head)
+    assert fusion.pop('score_thr') == s2.model.tracker.birth_score_thr
+    assert {k: v for k, v in s2.model.panoptic_fusion_head.items() if k != 'score_thr'} == fusion
     assert tuple(cfg.load_from_partial.allow_unexpected) == ('refiner.',)
 
 

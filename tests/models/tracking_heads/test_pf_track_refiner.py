@@ -405,3 +405,21 @@ def test_trajectory_normalizer_all_values():
     torch.testing.assert_close(default, 0.5 * masked / ok.sum())
     with pytest.raises(ValueError, match='traj_normalizer'):
         _loss(traj_normalizer='mean')
+
+
+def test_residual_cls_starts_as_the_identity_on_the_decoder_logits():
+    released, residual = _refiner(), _refiner(residual_cls=True)
+    # the same parameters (keys and shapes): only how the class branch's output is used differs
+    assert {k: v.shape for k, v in released.state_dict().items()} == {
+        k: v.shape for k, v in residual.state_dict().items()
+    }
+    inst = _instances()
+    with torch.no_grad():
+        out = residual(inst, _pos())
+        assert torch.equal(out.cls_logits, inst.cls_logits)  # zero last layer: exactly the input
+        torch.testing.assert_close(out.scores, inst.cls_logits.sigmoid().amax(-1))
+        assert not torch.equal(released(inst, _pos()).cls_logits, inst.cls_logits)
+        # a trained class branch adds its output to the decoder's logits
+        last = residual.reasoner['cls_branch'][-1]
+        last.bias.fill_(0.5)
+        torch.testing.assert_close(residual(inst, _pos()).cls_logits, inst.cls_logits + 0.5)

@@ -136,6 +136,12 @@ class PFTrackRefiner(BaseModule):
         enabled: False switches the refiner off (the paper's refiner ablation): no parameters,
             ``forward`` returns its input unchanged and no future is predicted, so tracks stay where
             they were last recorded.
+        residual_cls: the refined class logits are the decoder's logits plus the class branch's
+            output, whose last layer starts at zero, so the refiner starts as the identity on the
+            scores. Released (paper configs): False, the class branch predicts the logits itself
+            (same parameters either way). The CPU smoke model sets True: its 72-iteration stage 2
+            cannot train a fresh class branch above the tracker's 0.4 record threshold (measured:
+            no track is recorded after 72 or 288 iterations, so LaGS reports no instance).
     """
 
     def __init__(
@@ -155,9 +161,11 @@ class PFTrackRefiner(BaseModule):
         time_temperature: float = 10000.0,
         ref_eps: float = 1e-5,
         enabled: bool = True,
+        residual_cls: bool = False,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
+        self.residual_cls = bool(residual_cls)
         if num_history < 2 or num_future < 1 or min(num_history_layers, num_future_layers) < 1:
             raise ValueError(
                 'PFTrackRefiner needs num_history >= 2, num_future >= 1 and >= 1 layer per transformer, '
@@ -220,6 +228,10 @@ class PFTrackRefiner(BaseModule):
                 if isinstance(m, nn.Linear):
                     nn.init.xavier_uniform_(m.weight)
                     nn.init.zeros_(m.bias)
+        if self.enabled and self.residual_cls:
+            # The refiner starts as the identity on the decoder's scores (see residual_cls).
+            nn.init.zeros_(self.reasoner['cls_branch'][-1].weight)
+            nn.init.zeros_(self.reasoner['cls_branch'][-1].bias)
 
     # ------------------------------------------------------------------ tensors
     @staticmethod
@@ -314,6 +326,8 @@ class PFTrackRefiner(BaseModule):
 
         # 3. refinement of class and box.
         logits_v = parts['cls_branch'](new_query)
+        if self.residual_cls:
+            logits_v = logits_v + cls_logits[rows].to(logits_v.dtype)
         code_v, ref_v = self.box_coder.refine_centre(
             parts['box_branch'](new_query), ref_points[rows], self.ref_eps
         )
@@ -387,7 +401,14 @@ class PFTrackRefiner(BaseModule):
         grid_lo = self.grid.min_tensor(query.device, query.dtype)
         grid_size = self.grid.size_tensor(query.device, query.dtype)
         ref_pc = self.box_coder.normalise(grid_lo + instances.ref_points * grid_size)
-        out = self.reason(query, query_pos.to(query), ref_pc, memory, ~mem_valid)
+        out = self.reason(
+            query,
+            query_pos.to(query),
+            ref_pc,
+            memory,
+            ~mem_valid,
+            cls_logits=instances.cls_logits if self.residual_cls else None,
+        )
         boxes = released_code_to_boxes(out.box_code)
         # frame_shift put the head's outputs in the newest history slot; the reasoner's memory holds
         # the refined embedding there.
