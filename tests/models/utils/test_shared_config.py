@@ -1,6 +1,7 @@
 """inject_shared: set where absent, equal values pass, conflicts and unknown keys raise, '?' keys skip."""
 
 import pytest
+import torch
 
 import lags  # noqa: F401  (registration)
 from lags.models.layers import LaGSMultiViewDeformableCrossAttention
@@ -87,3 +88,16 @@ def test_the_result_builds_the_module():
     )
     sca = MODELS.build(cfg)
     assert isinstance(sca, LaGSMultiViewDeformableCrossAttention) and sca.embed_dims == 8
+
+
+class _NoConstructor(torch.nn.Module):
+    """A parameter-free module with nn.Module's own constructor (its **kwargs take nothing)."""
+
+
+def test_a_module_without_its_own_constructor_takes_no_shared_value():
+    assert inject_shared(dict(type=_NoConstructor), **{'?embed_dims': 8}) == dict(type=_NoConstructor)
+    with pytest.raises(TypeError, match="does not take the shared value 'embed_dims'"):
+        inject_shared(dict(type=_NoConstructor), embed_dims=8)
+    # the SGE encoder's compensation slot: the parameter-free identity gets no embed_dims
+    assert inject_shared(dict(type='LaGSIdentityEMC'), **{'?embed_dims': 8}) == dict(type='LaGSIdentityEMC')
+    assert inject_shared(None, 'LaGSFeatureAwareEMC', **{'?embed_dims': 8})['embed_dims'] == 8

@@ -11,7 +11,6 @@ has no Gaussian heads).
 from __future__ import annotations
 
 import dataclasses
-import inspect
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -26,18 +25,6 @@ from .latent_gaussian_encoder import LatentGaussianEncoder
 
 #: The release's fine-query budget split: at least this many fresh samples every frame.
 RELEASED_MIN_FRESH = 2048
-
-
-def _inject_named(cfg: dict | None, default_type: str, **shared) -> dict:
-    """``inject_shared`` of the values the module's constructor names explicitly (the parameter-free
-    ego-motion modules take no ``embed_dims``, though ``nn.Module.__init__`` accepts ``**kwargs``)."""
-    cfg = dict(cfg or dict(type=default_type))
-    cfg.setdefault('type', default_type)
-    cls = MODELS.get(cfg['type']) if isinstance(cfg['type'], str) else cfg['type']
-    if cls is None:
-        raise KeyError(f'"{cfg["type"]}" is not registered in mmdet3d MODELS')
-    params = inspect.signature(cls.__init__).parameters
-    return inject_shared(cfg, **{k: v for k, v in shared.items() if k in params})
 
 
 @dataclass
@@ -158,7 +145,7 @@ class SGEEncoder(LatentGaussianEncoder):
         self.fov_min_depth = float(fov_min_depth)
         self.detach_memory = detach_memory
         self.ego_motion = MODELS.build(
-            _inject_named(ego_motion, 'LaGSFeatureAwareEMC', embed_dims=self.embed_dims)
+            inject_shared(ego_motion, 'LaGSFeatureAwareEMC', **{'?embed_dims': self.embed_dims})
         )
         self.pruning = MODELS.build(inject_shared(pruning, 'LaGSGaussianPruning'))
         max_kept = getattr(self.pruning, 'max_kept', None)
@@ -171,7 +158,7 @@ class SGEEncoder(LatentGaussianEncoder):
         self.confidence = None
         if confidence is not None:
             self.confidence = MODELS.build(
-                _inject_named(confidence, 'LaGSOpacityConfidence', num_classes=num_sem)
+                inject_shared(confidence, 'LaGSOpacityConfidence', **{'?num_classes': num_sem})
             )
         self.loss_gaussian_depth = (
             None if loss_gaussian_depth is None else MODELS.build(dict(loss_gaussian_depth))

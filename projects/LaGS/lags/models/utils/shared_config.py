@@ -6,6 +6,7 @@ import copy
 import inspect
 
 from mmdet3d.registry import MODELS
+from torch import nn
 
 from ...structures import GridSpec
 
@@ -14,6 +15,10 @@ OPTIONAL_PREFIX = '?'
 
 
 def _accepts(cls, key: str) -> bool:
+    # A module without a constructor of its own inherits ``nn.Module.__init__(*args, **kwargs)``,
+    # whose ``**kwargs`` takes no argument: it accepts nothing.
+    if cls.__init__ in (object.__init__, nn.Module.__init__):
+        return False
     params = inspect.signature(cls.__init__).parameters
     return key in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
 
