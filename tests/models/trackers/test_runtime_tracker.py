@@ -138,6 +138,30 @@ def test_a_track_is_kept_while_it_missed_fewer_than_max_age_frames():
     assert tr.propagate(EYE, t + 1.0) is None
 
 
+def test_birth_min_distance_refuses_a_second_id_next_to_an_active_track():
+    for dist, born in ((None, [True, True, True]), (2.0, [False, True, True])):
+        tr = _tracker(birth_min_distance=dist)
+        tr.propagate(EYE, 0.0, sequence_start=True)
+        _update(tr, None, detections([[0.0, 0.0, 0.5]], [0.9]))
+        tracks = tr.propagate(EYE, 0.5)
+        # fresh detections 1.5 m (a duplicate), 2.5 m and 6 m from the active track
+        dets = detections([[1.5, 0.0, 0.5], [0.0, 2.5, 0.5], [6.0, 0.0, 0.5]], [0.9, 0.9, 0.9])
+        out = _update(tr, tracks, dets, [[0.0, 0.0, 0.5]], [0.9])
+        assert out.active.tolist()[:3] == born, dist
+        assert out.output_mask.tolist()[:3] == born, dist  # a refused slot is not reported either
+        assert out.active.tolist()[3] and out.state.ids.tolist()[3] == 0  # the track goes on
+        # every fresh slot still takes an id (the release's numbering)
+        assert out.state.ids.tolist()[:3] == [1, 2, 3]
+    # an inactive track (score below track_score_thr) does not block a birth
+    tr = _tracker(birth_min_distance=2.0)
+    tr.propagate(EYE, 0.0, sequence_start=True)
+    _update(tr, None, detections([[0.0, 0.0, 0.5]], [0.9]))
+    out = _update(tr, tr.propagate(EYE, 0.5), detections([[1.0, 0.0, 0.5]], [0.9]), [[0.0, 0.0, 0.5]], [0.1])
+    assert out.active.tolist() == [True, False]
+    with pytest.raises(ValueError, match='birth_min_distance'):
+        _tracker(birth_min_distance=0.0)
+
+
 def test_an_active_frame_resets_the_miss_count():
     tr = _tracker(max_age_since_update=2)
     tr.propagate(EYE, 0.0, sequence_start=True)

@@ -23,6 +23,8 @@ released LaGS test path does it (``base.py`` ``validation_step``, ``frame_summar
      rebuilt; a track below it keeps the features of its last recorded frame;
   3. *active* (alive, or born for a new slot) where the state's score > ``track_score_thr`` /
      ``birth_score_thr``; *reported* where > ``output_score_thr``;
+     (not in the release: with ``birth_min_distance`` a fresh slot near an active track is neither
+     active nor reported);
   4. every slot without an id takes the next one, in slot order, active or not;
   5. ``update_active_tracks``: an active track's miss count is reset, an inactive track's grows; a
      track is kept while its miss count < ``max_age_since_update``.
@@ -189,6 +191,11 @@ class LaGSRuntimeTracker(TrackerStateMixin):
             (release: [-61.2, -61.2, -10, 61.2, 61.2, 10]).
         use_future_motion: move a track's reference point by its first predicted motion step before
             the head (release: True).
+        birth_min_distance: metres, or None (release: None, no such rule). A fresh detection slot
+            whose reference point lies within this xy distance of an active track's is neither born
+            nor reported in that frame: the object already has its track, and a second id on it
+            would split its voxels (the duplicate that tracking by attention removes only with long
+            clip training; docs/tracking.md, "The CPU benchmark").
 
     The Per-Frame baseline is not a mode of this tracker: it is ``LaGSAssociationTracker`` with
     ``LaGSPerFrameAssociator`` (the single-frame merge, fresh ids every frame).
@@ -207,7 +214,12 @@ class LaGSRuntimeTracker(TrackerStateMixin):
         max_reported_boxes: int = 150,
         post_center_range: Sequence[float] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0),
         use_future_motion: bool = True,
+        birth_min_distance: float | None = None,
     ) -> None:
+        if birth_min_distance is not None and not birth_min_distance > 0:
+            raise ValueError(
+                f'LaGSRuntimeTracker: birth_min_distance must be > 0 metres or None, got {birth_min_distance}'
+            )
         for name, thr in (
             ('birth_score_thr', birth_score_thr),
             ('track_score_thr', track_score_thr),
@@ -243,6 +255,7 @@ class LaGSRuntimeTracker(TrackerStateMixin):
         self.max_reported_boxes = int(max_reported_boxes)
         self.post_center_range = post_center_range
         self.use_future_motion = bool(use_future_motion)
+        self.birth_min_distance = None if birth_min_distance is None else float(birth_min_distance)
         self.grid = GridSpec.coerce(grid)
         self.reset()
 
@@ -454,6 +467,9 @@ class LaGSRuntimeTracker(TrackerStateMixin):
         is_track = torch.arange(num, device=dev) >= num_dets
         active = torch.where(is_track, scores > self.track_score_thr, scores > self.birth_score_thr)
         output_mask = scores > self.output_score_thr
+        if self.birth_min_distance is not None:
+            covered = self.covered_by_tracks(state.ref_points, ~is_track, is_track & active)
+            active, output_mask = active & ~covered, output_mask & ~covered
 
         ids = state.ids.clone()
         new = ids < 0
@@ -485,6 +501,18 @@ class LaGSRuntimeTracker(TrackerStateMixin):
             kept=kept,
             boxes=boxes,
         )
+
+    def covered_by_tracks(self, ref_points: Tensor, candidates: Tensor, tracks: Tensor) -> Tensor:
+        """(Q,) bool: the ``candidates`` whose reference point lies within ``birth_min_distance``
+        (xy, metres) of one of the ``tracks``' (``ref_points`` (Q, 3) in [0, 1] over the grid;
+        ``candidates`` / ``tracks`` (Q,) bool)."""
+        size = self.grid.size_tensor(ref_points.device, torch.float64)[:2]
+        xy = ref_points[:, :2].double() * size  # metres from the grid corner
+        dist = torch.cdist(xy[candidates], xy[tracks])  # (C, T)
+        covered = torch.zeros_like(candidates)
+        if dist.numel():
+            covered[candidates] = (dist < self.birth_min_distance).any(1)
+        return covered
 
     def decode_boxes(self, state: LaGSTrackInstances, output_mask: Tensor) -> LaGSTrackBoxes:
         """The release's ``TrackNMSFreeCoder.decode``: the reported slots ranked by track score, the best
