@@ -5,7 +5,7 @@ DATA_DIR ?= data/synthetic
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
 
-.PHONY: env test lint format data demo clean help device-bundle device-check
+.PHONY: env test lint format data demo benchmark clean help device-bundle device-check
 
 help:
 	@echo "make env     build / update the pinned environment in $(VENV) (idempotent)"
@@ -14,6 +14,7 @@ help:
 	@echo "make format  ruff format + ruff check --fix"
 	@echo "make data    write the small synthetic world to $(DATA_DIR) (seeded, ~15 s)"
 	@echo "make demo    env + data + stage-1 and stage-2 training + tests of LaGS and Per-Frame, on CPU"
+	@echo "make benchmark  make demo's pipeline for training seeds 0 and 1, tables with the spread"
 	@echo "make device-bundle  wheels a bare GPU box lacks, into .device_bundle/ (needs the package index)"
 	@echo "make device-check OUT=DIR  the GPU check on such a box (tools/device_check.sh, ~9 min)"
 
@@ -34,12 +35,15 @@ test: env lint
 	CUDA_VISIBLE_DEVICES=$${CUDA_VISIBLE_DEVICES--1} $(PY) -m pytest $(PYTEST_ARGS)
 
 data: env
-	CUDA_VISIBLE_DEVICES=-1 $(PY) tools/create_synthetic_data.py --out $(DATA_DIR) --scenes 8 --frames 8 \
-		--val-scenes 2 --seed 0 --grid 40 40 8 --range -16 -16 -1 16 16 5.4 --image-size 64 112 \
+	CUDA_VISIBLE_DEVICES=-1 $(PY) tools/create_synthetic_data.py --out $(DATA_DIR) --scenes 16 --frames 8 \
+		--val-scenes 4 --seed 0 --grid 40 40 8 --range -8 -8 -1 8 8 2.2 --image-size 64 112 \
 		--pedestrian-gap 8 20
 
 demo: env
 	@DATA_DIR=$(DATA_DIR) PYTHON=$(PY) bash tools/demo.sh
+
+benchmark: env
+	@DATA_DIR=$(DATA_DIR) PYTHON=$(PY) bash tools/benchmark_demo.sh
 
 device-bundle:
 	BUNDLE_LEAN=$${BUNDLE_LEAN-1} bash tools/prepare_device_bundle.sh $${BUNDLE_DIR:-.device_bundle}

@@ -1,9 +1,9 @@
 """Write the synthetic world (lags.datasets.synthetic) in the nuScenes / Occ3D layout.
 
-Example (the small CPU set)::
+Example (the CPU benchmark's world, `make data`)::
 
-    python tools/create_synthetic_data.py --out data/synthetic --scenes 4 --frames 8 --seed 0 \
-        --grid 40 40 8 --range -16 -16 -1 16 16 5.4 --image-size 64 112
+    python tools/create_synthetic_data.py --out data/synthetic --scenes 16 --frames 8 --val-scenes 4 \
+        --seed 0 --grid 40 40 8 --range -8 -8 -1 8 8 2.2 --image-size 64 112 --pedestrian-gap 8 20
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@
 # own recipe; the single-frame losses are then added).
 _base_ = ['./ctvis_lags-smoke_r18_synthetic.py']
 
-load_from = 'work_dirs/demo/stage1/epoch_36.pth'
+load_from = 'work_dirs/demo/stage1/epoch_30.pth'
 load_from_partial = dict(allow_missing=('assoc_head.',))
 model = dict(
     data_preprocessor=dict(type='LaGSClipDataPreprocessor'),

@@ -1,11 +1,11 @@
 # CPU smoke configuration of SGE, stage f1p7: the LaGS smoke model
-# (../lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py: the released architecture at small widths on the
+# (../lags/lags-smoke_r18_1xb1-30e_synthetic-stage1.py: the released architecture at small widths on the
 # synthetic world) with the SGE deltas of the paper configs (../_base_/models/sge.py, docs/sge.md):
 # the streaming encoder with its fine-Gaussian memory, the SGE detector, warm-up clips, the
 # depth-rendering and FoV losses. Only sizes differ from the release's SGE; like the release's f1p7 it
 # starts from the image backbone up (not from LaGS), gradients clipped at 35 (the smoke's).
 _base_ = [
-    '../lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py',
+    '../lags/lags-smoke_r18_1xb1-30e_synthetic-stage1.py',
     '../_base_/models/sge.py',
 ]
 
@@ -15,8 +15,8 @@ sge_smoke_budget = 1024
 sge_smoke_min_fresh = sge_smoke_budget * 2048 // 8192  # 256
 sge_smoke_max_kept = sge_smoke_budget * 6144 // 8192  # 768
 # The release keeps centres in its voxel range + 1 m; here the smoke grid's range
-# ([-16, -16, -1, 16, 16, 5.4]) + 1 m.
-sge_smoke_keep_range = [-17.0, -17.0, -2.0, 17.0, 17.0, 6.4]
+# ([-8, -8, -1, 8, 8, 2.2]) + 1 m.
+sge_smoke_keep_range = [-9.0, -9.0, -2.0, 9.0, 9.0, 3.2]
 # Clips of 3 no-grad warm-up frames + 1 supervised frame: short for CPU (the release: 7 + 1, 8-frame clips).
 sge_smoke_f1p7_warmup_frames = 3
 

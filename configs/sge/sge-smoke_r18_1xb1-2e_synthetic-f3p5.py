@@ -20,7 +20,7 @@ model = dict(
     decoder={{_base_.sge_stage2_model.decoder}},
     tracker={{_base_.lags_tracker}},
     # the released ST-Refiner (lags_refiner's depths, heads and FFN) at the smoke widths, as in
-    # ../lags/lags-smoke_r18_1xb1-2e_synthetic-stage2.py; grid, width, classes and box range come from
+    # ../lags/lags-smoke_r18_1xb1-8e_synthetic-stage2.py; grid, width, classes and box range come from
     # the model
     refiner=dict(type='PFTrackRefiner', num_heads=4, ffn_dims=128),
     refiner_loss={{_base_.lags_released_refiner_loss}},

@@ -16,7 +16,7 @@ from tests.apis.world import FRAMES_PER_SCENE as N
 from tests.apis.world import SMALL_MODEL, SMOKE_S2, VAL_INFOS
 from tests.models.detectors._sge_smoke import sge_encoder_cfg
 
-SMOKE_S1 = SMOKE_S2.replace('-2e_synthetic-stage2', '-36e_synthetic-stage1')
+SMOKE_S1 = SMOKE_S2.replace('-8e_synthetic-stage2', '-30e_synthetic-stage1')
 
 
 def sge_config(stage: int) -> Config:

@@ -11,7 +11,7 @@ import os.path as osp
 
 from tests.conftest import REPO_ROOT
 
-SMOKE_S2 = osp.join(REPO_ROOT, 'configs', 'lags', 'lags-smoke_r18_1xb1-2e_synthetic-stage2.py')
+SMOKE_S2 = osp.join(REPO_ROOT, 'configs', 'lags', 'lags-smoke_r18_1xb1-8e_synthetic-stage2.py')
 #: A smaller smoke model (fewer queries, layers and fine Gaussians): the tests check plumbing, fast.
 SMALL_MODEL = {
     'model.decoder.num_instance_queries': 10,
@@ -24,7 +24,7 @@ SMALL_MODEL = {
 FRAMES_PER_SCENE = 2
 WORLD_ARGS = [
     '--scenes', '3', '--frames', str(FRAMES_PER_SCENE), '--val-scenes', '2', '--seed', '3',
-    '--grid', '40', '40', '8', '--range', '-16', '-16', '-1', '16', '16', '5.4',
+    '--grid', '40', '40', '8', '--range', '-8', '-8', '-1', '8', '8', '2.2',
     '--image-size', '64', '112', '--lidar-beams', '8', '--lidar-azimuths', '256',
 ]  # fmt: skip
 VAL_INFOS = 'synthetic_infos_val.pkl'

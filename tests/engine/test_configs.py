@@ -38,9 +38,9 @@ SHIPPED = (
     'lags/lags-2s_r50_8xb1-12e_occ3d-waymo-panoptic-stage1.py',
     'lags/lags-2s_r50_8xb1-12e_occ3d-waymo-panoptic-stage2.py',
     'lags/lags-cotr_v99_8xb1-12e_occ3d-nus-panoptic-stage1.py',
-    'lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py',
-    'lags/lags-smoke_r18_1xb1-2e_synthetic-stage2.py',
-    'lags/lags-smoke_r18_1xb1-2e_synthetic-perframe.py',
+    'lags/lags-smoke_r18_1xb1-30e_synthetic-stage1.py',
+    'lags/lags-smoke_r18_1xb1-8e_synthetic-stage2.py',
+    'lags/lags-smoke_r18_1xb1-8e_synthetic-perframe.py',
     # SGE, the streaming successor (docs/sge.md; tests/parity/test_sge_checkpoint.py names them)
     *(
         f'sge/sge_{bb}_8xb1-12e_occ3d-{ds}-panoptic-{st}.py'
@@ -223,7 +223,7 @@ def test_every_type_resolves_in_its_registry(path):
 
 # ---------------------------------------------------------------- stage 2 starts from stage 1
 # `make demo` (tools/demo.sh) trains the smoke stage 1 into this work dir, not work_dirs/<config name>.
-DEMO_STAGE1_WORK_DIRS = {'lags-smoke_r18_1xb1-36e_synthetic-stage1.py': 'work_dirs/demo/stage1'}
+DEMO_STAGE1_WORK_DIRS = {'lags-smoke_r18_1xb1-30e_synthetic-stage1.py': 'work_dirs/demo/stage1'}
 
 
 def _bases(path: str) -> list[str]:

@@ -128,9 +128,9 @@ def test_paper_configs_evaluate_with_the_release_precision(name, autocast):
 @pytest.mark.parametrize(
     'name',
     [
-        'lags-smoke_r18_1xb1-36e_synthetic-stage1.py',
-        'lags-smoke_r18_1xb1-2e_synthetic-stage2.py',
-        'lags-smoke_r18_1xb1-2e_synthetic-perframe.py',
+        'lags-smoke_r18_1xb1-30e_synthetic-stage1.py',
+        'lags-smoke_r18_1xb1-8e_synthetic-stage2.py',
+        'lags-smoke_r18_1xb1-8e_synthetic-perframe.py',
     ],
 )
 def test_smoke_configs_evaluate_in_float32(name):

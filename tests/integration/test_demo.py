@@ -1,8 +1,8 @@
 """`make demo`'s pipeline end to end (tools/demo.sh); LaGS should track better than Per-Frame (see the end).
 
-About 15 minutes on two cores: the synthetic world, stage 1 (36 epochs), stage 2 (3-frame
+About 26 minutes on two cores: the synthetic world, stage 1 (30 epochs), stage 2 (8 epochs of 3-frame
 clips), tests of LaGS and of the Per-Frame baseline with the same weights, the association
-baselines of Table I on the stage-1 model, the tables, renderings.
+baselines of Table I on the stage-1 model, the tables, the tracking report, renderings.
 """
 
 from __future__ import annotations
@@ -46,16 +46,13 @@ def test_demo_lags_tracks_better_than_per_frame(tmp_path):
         assert row in proc.stdout
     renders = sorted(os.listdir(tmp_path / 'demo' / 'renders'))
     assert renders and all(r.endswith('.png') for r in renders)
-    # The same weights: only the association differs, so tracking should raise AQ and STQ. Known
-    # failure on the released-block smoke model (README, "Demo results"): its 72-iteration stage 2
-    # leaves too few instance scores above the tracker's 0.4 birth threshold (measured: LaGS and
-    # Per-Frame both STQ 0.00 in one fresh-clone run, LaGS 6.93 / AQ 1.34 vs Per-Frame 5.93 / 1.03
-    # on another run's stage-1 weights). Reported as an expected failure with the numbers until the
-    # CPU benchmark (a learnable world and schedule) makes it hold; every check above stays strict.
-    keys = ('occ4d/STQ', 'occ4d/AQ', 'occ4d/mIoU_things')
-    if not (lags['occ4d/AQ'] > per_frame['occ4d/AQ'] and lags['occ4d/STQ'] > per_frame['occ4d/STQ']):
-        pytest.xfail(
-            'LaGS does not track better than Per-Frame on the smoke model yet: '
-            f'LaGS {[round(lags[k], 2) for k in keys]} vs Per-Frame {[round(per_frame[k], 2) for k in keys]} '
-            '(STQ, AQ, mIoU_things)'
-        )
+    report = json.loads((tmp_path / 'demo' / 'track_report.json').read_text())
+    assert set(report) >= {'LaGS', 'Per-Frame', '4D-LCA'}, sorted(report)
+    # The same weights: only the association differs, so tracking by attention must raise AQ and
+    # STQ over fresh ids every frame (relations, never values: README "Demo results").
+    keys = ('occ4d/STQ', 'occ4d/AQ', 'occ4d/STQ_1', 'occ4d/mIoU_things')
+    numbers = f'LaGS {[round(lags[k], 2) for k in keys]} vs Per-Frame ' + str(
+        [round(per_frame[k], 2) for k in keys]
+    )
+    assert lags['occ4d/AQ'] > per_frame['occ4d/AQ'], numbers
+    assert lags['occ4d/STQ'] > per_frame['occ4d/STQ'], numbers

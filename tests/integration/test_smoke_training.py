@@ -15,8 +15,8 @@ import pytest
 
 from tests.conftest import PYTHON, REPO_ROOT, run_cli
 
-S1 = osp.join(REPO_ROOT, 'configs', 'lags', 'lags-smoke_r18_1xb1-36e_synthetic-stage1.py')
-S2 = osp.join(REPO_ROOT, 'configs', 'lags', 'lags-smoke_r18_1xb1-2e_synthetic-stage2.py')
+S1 = osp.join(REPO_ROOT, 'configs', 'lags', 'lags-smoke_r18_1xb1-30e_synthetic-stage1.py')
+S2 = osp.join(REPO_ROOT, 'configs', 'lags', 'lags-smoke_r18_1xb1-8e_synthetic-stage2.py')
 TRAIN = osp.join(REPO_ROOT, 'tools', 'train.py')
 TEST = osp.join(REPO_ROOT, 'tools', 'test.py')
 
@@ -62,12 +62,12 @@ def world(tmp_path_factory) -> str:
             '40',
             '8',
             '--range',
-            '-16',
-            '-16',
+            '-8',
+            '-8',
             '-1',
-            '16',
-            '16',
-            '5.4',
+            '8',
+            '8',
+            '2.2',
             '--image-size',
             '64',
             '112',

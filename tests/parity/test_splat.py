@@ -34,7 +34,7 @@ TOLERANCES = {torch.float64: (1e-10, 1e-13), torch.float32: (0.0, 1e-5)}
 #: The fixture's volume outputs -> our SplatStats / output names.
 VOLUMES = ('features', 'features_ungated', 'occupancy', 'density', 'prob_sum')
 #: Under configs/: the paper model (and R50 by inheritance) and the smoke model.
-PAPER_MODELS = ('_base_/models/lags_v99.py', 'lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py')
+PAPER_MODELS = ('_base_/models/lags_v99.py', 'lags/lags-smoke_r18_1xb1-30e_synthetic-stage1.py')
 
 
 @pytest.fixture(scope='module')

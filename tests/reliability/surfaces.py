@@ -24,7 +24,7 @@ from ..conftest import REPO_ROOT
 
 GRID = (4, 3, 2)  # (X, Y, Z) voxels of 1 m: the track_offline infos' occ_range / voxel_size
 SCENE = 's'
-SMOKE_S1 = osp.join(REPO_ROOT, 'configs', 'lags', 'lags-smoke_r18_1xb1-36e_synthetic-stage1.py')
+SMOKE_S1 = osp.join(REPO_ROOT, 'configs', 'lags', 'lags-smoke_r18_1xb1-30e_synthetic-stage1.py')
 PAPER_R50_S1 = osp.join(REPO_ROOT, 'configs', 'lags', 'lags-2s_r50_8xb1-12e_occ3d-nus-panoptic-stage1.py')
 #: The smallest release: its manifest gives the keys / shapes of a full checkpoint.
 SMALLEST = 'lags_2s-r50-nusc-f1'

@@ -22,3 +22,12 @@ def test_table_matches_prefixed_keys_and_marks_missing_ones():
     assert lines[0].split() == ['metric', '(%)', 'LaGS', 'Per-Frame']
     assert lines[1].split() == ['AQ', '3.15', '2.20']
     assert lines[2].split() == ['STQ', '10.00', '-']
+
+
+def test_several_runs_print_their_mean_and_half_range():
+    runs = [{'occ4d/AQ': 4.0, 'occ4d/STQ': 10.0}, {'occ4d/AQ': 6.0}]
+    table = _module().metric_table({'LaGS': runs, 'One': {'AQ': 1.0}}, keys=('AQ', 'STQ', 'IoU'))
+    lines = table.splitlines()
+    assert lines[1].split() == ['AQ', '5.00', '±', '1.00', '1.00']
+    assert lines[2].split() == ['STQ', '10.00', '±', '0.00', '-']  # only the run that has it
+    assert lines[3].split() == ['IoU', '-', '-']

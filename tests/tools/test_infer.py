@@ -130,7 +130,7 @@ def test_infer_overwrite_clears_the_older_run_and_gives_the_same_files(setup, tm
     import os.path as osp
 
     world, _, _ = setup
-    s1 = osp.join(osp.dirname(SMOKE_S2), 'lags-smoke_r18_1xb1-36e_synthetic-stage1.py')
+    s1 = osp.join(osp.dirname(SMOKE_S2), 'lags-smoke_r18_1xb1-30e_synthetic-stage1.py')
     args = [s1, '--ann-file', f'{world}/{VAL_INFOS}', '--max-frames', '2', *_opts()]
     fresh, used = tmp_path / 'fresh', tmp_path / 'used'
     torch.manual_seed(0)

@@ -77,6 +77,6 @@ def test_cli_writes_non_empty_pngs_of_a_frame(rg, tmp_path_factory, tmp_path):
     )
     assert len(paths) == 2 and all(p.endswith('.png') for p in paths)
     bev, occ = (cv2.imread(p) for p in paths)
-    # 32 m at 0.1 m per pixel; Gaussians drawn (not all background); occupancy on the 40 x 40 grid
-    assert bev.shape == (320, 320, 3) and (bev != 255).any(axis=2).mean() > 0.05
+    # 16 m at 0.1 m per pixel; Gaussians drawn (not all background); occupancy on the 40 x 40 grid
+    assert bev.shape == (160, 160, 3) and (bev != 255).any(axis=2).mean() > 0.05
     assert occ.shape == (40, 40, 3) and occ.std() > 0

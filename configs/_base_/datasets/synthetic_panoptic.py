@@ -1,11 +1,12 @@
 # The synthetic world (tools/create_synthetic_data.py), the CPU demo / smoke-test dataset:
-#   python tools/create_synthetic_data.py --out data/synthetic --scenes 4 --frames 8 --seed 0 \
-#       --grid 40 40 8 --range -16 -16 -1 16 16 5.4 --image-size 64 112
+#   python tools/create_synthetic_data.py --out data/synthetic --scenes 16 --frames 8 --val-scenes 4 \
+#       --seed 0 --grid 40 40 8 --range -8 -8 -1 8 8 2.2 --image-size 64 112 --pedestrian-gap 8 20
+# (`make data`): 0.4 m voxels, the paper's, over a 16 x 16 x 3.2 m window around the ego.
 # Same dataset class, transforms and layout as nuScenes; grid and images are small.
 _base_ = ['./occ3d_nuscenes_panoptic.py']
 
 data_root = 'data/synthetic/'
-occ_range = [-16.0, -16.0, -1.0, 16.0, 16.0, 5.4]
+occ_range = [-8.0, -8.0, -1.0, 8.0, 8.0, 2.2]
 grid_shape = (40, 40, 8)
 image_size = (64, 112)
 depth_range = (0.5, 45.0)

@@ -23,8 +23,8 @@ from lags.datasets.transforms import LaGSGridFrame, LaGSPackOccInputs
 
 REPO_ROOT = osp.dirname(osp.dirname(osp.dirname(osp.dirname(osp.abspath(__file__)))))
 CONFIGS = osp.join(REPO_ROOT, 'configs', 'lags')
-SMOKE_STAGE1 = osp.join(CONFIGS, 'lags-smoke_r18_1xb1-36e_synthetic-stage1.py')
-SMOKE_STAGE2 = osp.join(CONFIGS, 'lags-smoke_r18_1xb1-2e_synthetic-stage2.py')
+SMOKE_STAGE1 = osp.join(CONFIGS, 'lags-smoke_r18_1xb1-30e_synthetic-stage1.py')
+SMOKE_STAGE2 = osp.join(CONFIGS, 'lags-smoke_r18_1xb1-8e_synthetic-stage2.py')
 
 IMG_H, IMG_W, FOCAL, NUM_CAMS = 64, 112, 56.0, 6
 CAR_ID, CAR_CLASS, DRIVEABLE, FREE = 7, 4, 11, 17

@@ -15,7 +15,7 @@ from lags.models.detectors import LaGS, LaGSAssociationTracker
 from ._smoke import CONFIGS, batch, build_smoke_model, frame_results, pack
 from .test_frozen_modules import CTVIS, _clip
 
-SMOKE_PERFRAME = osp.join(CONFIGS, 'lags-smoke_r18_1xb1-2e_synthetic-perframe.py')
+SMOKE_PERFRAME = osp.join(CONFIGS, 'lags-smoke_r18_1xb1-8e_synthetic-perframe.py')
 
 
 @pytest.fixture(scope='module')

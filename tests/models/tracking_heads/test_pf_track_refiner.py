@@ -407,19 +407,29 @@ def test_trajectory_normalizer_all_values():
         _loss(traj_normalizer='mean')
 
 
-def test_residual_cls_starts_as_the_identity_on_the_decoder_logits():
-    released, residual = _refiner(), _refiner(residual_cls=True)
+def test_identity_start_starts_as_the_identity_on_the_decoder_outputs():
+    released, fresh = _refiner(), _refiner(identity_start=True)
     # the same parameters (keys and shapes): only how the class branch's output is used differs
     assert {k: v.shape for k, v in released.state_dict().items()} == {
-        k: v.shape for k, v in residual.state_dict().items()
+        k: v.shape for k, v in fresh.state_dict().items()
     }
     inst = _instances()
     with torch.no_grad():
-        out = residual(inst, _pos())
+        out = fresh(inst, _pos())
         assert torch.equal(out.cls_logits, inst.cls_logits)  # zero last layer: exactly the input
         torch.testing.assert_close(out.scores, inst.cls_logits.sigmoid().amax(-1))
-        assert not torch.equal(released(inst, _pos()).cls_logits, inst.cls_logits)
+        # no reference point moved inside the box range (up to the logit round trip; outside it the
+        # release's clamp of the reference logit applies), no motion predicted
+        lo, size = (torch.tensor(v, dtype=torch.float64) for v in (GRID.min, GRID.size))
+        inside = ((fresh.box_coder.normalise(lo + inst.ref_points * size) - 0.5).abs() < 0.49).all(-1)
+        assert inside.any()
+        torch.testing.assert_close(out.ref_points[inside], inst.ref_points[inside], rtol=0, atol=1e-5)
+        assert torch.equal(out.future_motion, torch.zeros_like(out.future_motion))
+        rel = released(inst, _pos())
+        assert not torch.equal(rel.cls_logits, inst.cls_logits)
+        assert (rel.ref_points - inst.ref_points).abs().max() > 1e-3
+        assert rel.future_motion.abs().max() > 1e-3
         # a trained class branch adds its output to the decoder's logits
-        last = residual.reasoner['cls_branch'][-1]
+        last = fresh.reasoner['cls_branch'][-1]
         last.bias.fill_(0.5)
-        torch.testing.assert_close(residual(inst, _pos()).cls_logits, inst.cls_logits + 0.5)
+        torch.testing.assert_close(fresh(inst, _pos()).cls_logits, inst.cls_logits + 0.5)

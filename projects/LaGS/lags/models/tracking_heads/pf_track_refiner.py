@@ -136,12 +136,15 @@ class PFTrackRefiner(BaseModule):
         enabled: False switches the refiner off (the paper's refiner ablation): no parameters,
             ``forward`` returns its input unchanged and no future is predicted, so tracks stay where
             they were last recorded.
-        residual_cls: the refined class logits are the decoder's logits plus the class branch's
-            output, whose last layer starts at zero, so the refiner starts as the identity on the
-            scores. Released (paper configs): False, the class branch predicts the logits itself
-            (same parameters either way). The CPU smoke model sets True: its 72-iteration stage 2
-            cannot train a fresh class branch above the tracker's 0.4 record threshold (measured:
-            no track is recorded after 72 or 288 iterations, so LaGS reports no instance).
+        identity_start: a fresh refiner starts as the identity on the decoder's outputs: the refined
+            class logits are the decoder's logits plus the class branch's output, and the last
+            layers of the class, box and motion branches start at zero (no score changed, no
+            reference point moved, no motion predicted). Released (paper configs): False, the class
+            branch predicts the logits itself and every branch starts Xavier-random (same parameters
+            either way). The CPU smoke model sets True: its short stage 2 cannot train a fresh class
+            branch above the tracker's 0.4 record threshold (measured: no track is recorded after 72
+            or 288 iterations), and a fresh box / motion branch moves every track's reference point
+            by metres each frame, so the propagated queries lose their objects (docs/tracking.md).
     """
 
     def __init__(
@@ -161,11 +164,11 @@ class PFTrackRefiner(BaseModule):
         time_temperature: float = 10000.0,
         ref_eps: float = 1e-5,
         enabled: bool = True,
-        residual_cls: bool = False,
+        identity_start: bool = False,
         init_cfg: dict | None = None,
     ) -> None:
         super().__init__(init_cfg=init_cfg)
-        self.residual_cls = bool(residual_cls)
+        self.identity_start = bool(identity_start)
         if num_history < 2 or num_future < 1 or min(num_history_layers, num_future_layers) < 1:
             raise ValueError(
                 'PFTrackRefiner needs num_history >= 2, num_future >= 1 and >= 1 layer per transformer, '
@@ -228,10 +231,11 @@ class PFTrackRefiner(BaseModule):
                 if isinstance(m, nn.Linear):
                     nn.init.xavier_uniform_(m.weight)
                     nn.init.zeros_(m.bias)
-        if self.enabled and self.residual_cls:
-            # The refiner starts as the identity on the decoder's scores (see residual_cls).
-            nn.init.zeros_(self.reasoner['cls_branch'][-1].weight)
-            nn.init.zeros_(self.reasoner['cls_branch'][-1].bias)
+        if self.enabled and self.identity_start:
+            # The refiner starts as the identity on the decoder's outputs (see identity_start).
+            for branch in ('cls_branch', 'box_branch', 'motion_branch'):
+                nn.init.zeros_(self.reasoner[branch][-1].weight)
+                nn.init.zeros_(self.reasoner[branch][-1].bias)
 
     # ------------------------------------------------------------------ tensors
     @staticmethod
@@ -326,7 +330,7 @@ class PFTrackRefiner(BaseModule):
 
         # 3. refinement of class and box.
         logits_v = parts['cls_branch'](new_query)
-        if self.residual_cls:
+        if self.identity_start:
             logits_v = logits_v + cls_logits[rows].to(logits_v.dtype)
         code_v, ref_v = self.box_coder.refine_centre(
             parts['box_branch'](new_query), ref_points[rows], self.ref_eps
@@ -407,7 +411,7 @@ class PFTrackRefiner(BaseModule):
             ref_pc,
             memory,
             ~mem_valid,
-            cls_logits=instances.cls_logits if self.residual_cls else None,
+            cls_logits=instances.cls_logits if self.identity_start else None,
         )
         boxes = released_code_to_boxes(out.box_code)
         # frame_shift put the head's outputs in the newest history slot; the reasoner's memory holds

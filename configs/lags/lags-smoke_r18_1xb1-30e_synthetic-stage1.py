@@ -2,7 +2,8 @@
 # at small widths, on the synthetic world (`make data`: 40 x 40 x 8 grid of 0.8 m, 6 cameras at
 # 64 x 112). Only sizes differ from the paper model, besides the image backbone (a 3-stage ResNet-18
 # at 16 base channels, one stride-16 level, for the released FPN). Trains stage 1 on two CPU cores
-# in minutes: `mim train mmdet3d configs/lags/lags-smoke_r18_1xb1-36e_synthetic-stage1.py --gpus 0`.
+# in ~13 min (2880 iterations on `make data`'s 96 training frames):
+# `mim train mmdet3d configs/lags/lags-smoke_r18_1xb1-30e_synthetic-stage1.py --gpus 0`.
 _base_ = [
     '../_base_/models/lags_v99.py',
     '../_base_/datasets/synthetic_panoptic.py',
@@ -10,15 +11,19 @@ _base_ = [
     '../_base_/default_runtime.py',
 ]
 
-grid_range = [-16.0, -16.0, -1.0, 16.0, 16.0, 5.4]
-voxel_size = [0.8, 0.8, 0.8]
+# The paper's 0.4 m voxels over a window of the street around the ego: a car covers ~160 voxels
+# (~33 camera-visible), a pedestrian ~14 (at 0.8 m over 32 m a car had 22, a pedestrian 2, and no
+# instance was learned within the CPU budget). The top (2.2 m) cuts trucks and buses: the grid's extent.
+grid_range = {{_base_.occ_range}}
+voxel_size = [0.4, 0.4, 0.4]
 embed_dims = 64
-depth_min, depth_max, num_bins = 0.5, 24.5, 24
+# 24 depth bins of 0.5 m: the grid's farthest corner is 11.3 m from the LiDAR.
+depth_min, depth_max, num_bins = 0.25, 12.25, 24
 pyramid_channels = (16, 32, 48)
 pos_num_feats = 32  # sine channels per axis of every 3-D / image position encoding
 # The release's box range is 1.28 x its grid's xy extent (51.2 m over 40 m; z the grid's): the same
 # ratio here keeps most initial instance reference points ([0, 1] over the box range) on the grid.
-box_range = [-20.48, -20.48, -1.0, 20.48, 20.48, 5.4]
+box_range = [-10.24, -10.24, -1.0, 10.24, 10.24, 2.2]
 
 model = dict(
     grid=dict(range=grid_range, voxel_size=voxel_size, frame={{_base_.grid_frame}}),
@@ -85,7 +90,7 @@ model = dict(
 )
 
 train_dataloader = dict(batch_size=1)
-max_epochs = 36
+max_epochs = 30
 lr = 1e-3
 optim_wrapper = dict(type='OptimWrapper', optimizer=dict(lr=lr))
 param_scheduler = [
@@ -100,3 +105,11 @@ param_scheduler = [
 ]
 train_cfg = dict(max_epochs=max_epochs, val_interval=max_epochs)
 default_hooks = dict(logger=dict(interval=10), checkpoint=dict(interval=max_epochs))
+
+# Instance score threshold of the smoke model's tracker (birth, survival, record; the stage-2 and
+# Per-Frame configs read it): the release's single-frame panoptic threshold (0.2), the one every
+# Table-I baseline keeps instances above. The release's tracker uses 0.4, calibrated on a model
+# trained 12 epochs on nuScenes; the smoke model's focal-loss scores stay below it: on the
+# validation scenes the queries matched to a GT instance score median 0.45 and 90% below 0.48, so
+# 0.4 kept a third of the objects out of every method that uses it (docs/tracking.md).
+smoke_track_score_thr = 0.2
