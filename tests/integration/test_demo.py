@@ -49,7 +49,7 @@ def test_demo_lags_tracks_better_than_per_frame(tmp_path):
     report = json.loads((tmp_path / 'demo' / 'track_report.json').read_text())
     assert set(report) >= {'LaGS', 'Per-Frame', '4D-LCA'}, sorted(report)
     # The same weights: only the association differs, so tracking by attention must raise AQ and
-    # STQ over fresh ids every frame (relations, never values: README "Demo results").
+    # STQ over fresh ids every frame (relations, never values: README "CPU benchmark").
     keys = ('occ4d/STQ', 'occ4d/AQ', 'occ4d/STQ_1', 'occ4d/mIoU_things')
     numbers = f'LaGS {[round(lags[k], 2) for k in keys]} vs Per-Frame ' + str(
         [round(per_frame[k], 2) for k in keys]
