@@ -109,7 +109,7 @@ default_hooks = dict(logger=dict(interval=10), checkpoint=dict(interval=max_epoc
 # Instance score threshold of the smoke model's tracker (birth, survival, record; the stage-2 and
 # Per-Frame configs read it): the release's single-frame panoptic threshold (0.2), the one every
 # Table-I baseline keeps instances above. The release's tracker uses 0.4, calibrated on a model
-# trained 12 epochs on nuScenes; the smoke model's focal-loss scores stay below it: on the
-# validation scenes the queries matched to a GT instance score median 0.45 and 90% below 0.48, so
+# trained 12 epochs on nuScenes; the smoke model's focal-loss scores stay below it: after an
+# 18-epoch stage 1 the queries matched to a GT instance scored median 0.45 and 90% below 0.48, so
 # 0.4 kept a third of the objects out of every method that uses it (docs/tracking.md).
 smoke_track_score_thr = 0.2
