@@ -1,8 +1,9 @@
 # CPU smoke configuration: the released architecture (../_base_/models/lags_v99.py, block for block)
-# at small widths, on the synthetic world (`make data`: 40 x 40 x 8 grid of 0.8 m, 6 cameras at
-# 64 x 112). Only sizes differ from the paper model, besides the image backbone (a 3-stage ResNet-18
-# at 16 base channels, one stride-16 level, for the released FPN). Trains stage 1 on two CPU cores
-# in ~13 min (2880 iterations on `make data`'s 96 training frames):
+# at small widths, on the synthetic world (`make data`: 40 x 40 x 8 grid of 0.4 m around the ego,
+# 6 cameras at 64 x 112). Only sizes differ from the paper model, besides the image backbone (a
+# 3-stage ResNet-18 at 16 base channels, one stride-16 level, for the released FPN). Trains stage 1
+# on two CPU cores in 16 min 18 s (2880 iterations on `make data`'s 96 training frames, measured in
+# `make demo`):
 # `mim train mmdet3d configs/lags/lags-smoke_r18_1xb1-30e_synthetic-stage1.py --gpus 0`.
 _base_ = [
     '../_base_/models/lags_v99.py',

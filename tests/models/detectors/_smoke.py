@@ -2,7 +2,7 @@
 frames packed by the real transforms (``LaGSGridFrame``, ``LaGSPackOccInputs``).
 
 The smoke model is the one `make demo` trains (every stage at small widths, 40 x 40 x 8 grid of
-0.8 m voxels, 6 cameras at 64 x 112); the frames are small enough for a unit test but have the
+0.4 m voxels, 6 cameras at 64 x 112); the frames are small enough for a unit test but have the
 config's geometry, so a config change that breaks the model breaks these tests.
 """
 
